@@ -1,0 +1,84 @@
+"""Top-down pictures of a stage: walls, obstacles, robot with heading, goal and LIDAR rays (PIL, no display)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from tb3nav.envs.stages import Box, Cylinder, Stage
+
+__all__ = ["render_topdown", "save_gif"]
+
+_BACKGROUND = (245, 245, 240)
+_WALL = (60, 60, 70)
+_STATIC = (120, 110, 100)
+_MOVABLE = (200, 140, 60)
+_ROBOT = (40, 90, 200)
+_GOAL = (40, 170, 60)
+_RAY = (230, 60, 60)
+
+
+def render_topdown(
+    stage: Stage,
+    pose: np.ndarray | None = None,
+    goal: np.ndarray | None = None,
+    ranges: np.ndarray | None = None,
+    angles: np.ndarray | None = None,
+    *,
+    lidar_offset: float = -0.032,
+    range_max: float = 3.5,
+    goal_radius: float = 0.4,
+    robot_radius: float = 0.105,
+    size: int = 480,
+) -> np.ndarray:
+    """Draw ``stage`` seen from above as an ``[size, size, 3]`` uint8 RGB array (x right, y up).
+
+    ``pose`` is (x, y, yaw) of base_footprint; ``ranges``/``angles`` are the LIDAR beams (metres, radians relative
+    to the heading) drawn from the LIDAR origin ``lidar_offset`` metres ahead of the base (negative: behind).
+    """
+    x0, x1, y0, y1 = stage.extent
+    span = max(x1 - x0, y1 - y0) * 1.04
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    scale = size / span
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return ((x - cx) * scale + size / 2, size / 2 - (y - cy) * scale)
+
+    img = Image.new("RGB", (size, size), _BACKGROUND)
+    draw = ImageDraw.Draw(img)
+    for box in stage.walls:
+        draw.polygon([px(*c) for c in box.corners()], fill=_WALL)
+    for obstacle in stage.obstacles:
+        if isinstance(obstacle, Box):
+            colour = _STATIC if obstacle.static else _MOVABLE
+            draw.polygon([px(*c) for c in obstacle.corners()], fill=colour)
+        elif isinstance(obstacle, Cylinder):
+            (ox, oy), r = obstacle.center, obstacle.radius
+            (ax, ay), (bx, by) = px(ox - r, oy + r), px(ox + r, oy - r)
+            draw.ellipse([ax, ay, bx, by], fill=_STATIC)
+    if goal is not None:
+        gx, gy = float(goal[0]), float(goal[1])
+        (ax, ay), (bx, by) = px(gx - goal_radius, gy + goal_radius), px(gx + goal_radius, gy - goal_radius)
+        draw.ellipse([ax, ay, bx, by], outline=_GOAL, width=2)
+        draw.line([px(gx - 0.08, gy), px(gx + 0.08, gy)], fill=_GOAL, width=2)
+        draw.line([px(gx, gy - 0.08), px(gx, gy + 0.08)], fill=_GOAL, width=2)
+    if pose is not None:
+        x, y, yaw = (float(v) for v in pose)
+        c, s = math.cos(yaw), math.sin(yaw)
+        lx, ly = x + c * lidar_offset, y + s * lidar_offset
+        if ranges is not None and angles is not None:
+            for r, a in zip(np.asarray(ranges, dtype=float), np.asarray(angles, dtype=float)):
+                colour = _RAY if r < range_max else (240, 170, 170)
+                draw.line([px(lx, ly), px(lx + r * math.cos(yaw + a), ly + r * math.sin(yaw + a))], fill=colour, width=1)
+        (ax, ay), (bx, by) = px(x - robot_radius, y + robot_radius), px(x + robot_radius, y - robot_radius)
+        draw.ellipse([ax, ay, bx, by], fill=_ROBOT)
+        draw.line([px(x, y), px(x + 1.6 * robot_radius * c, y + 1.6 * robot_radius * s)], fill=(255, 255, 255), width=3)
+    return np.asarray(img, dtype=np.uint8)
+
+
+def save_gif(frames: list[np.ndarray], path, fps: float = 6.67) -> None:
+    """Write RGB frames as an animated GIF (default: the study's 6.67 Hz control rate)."""
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)

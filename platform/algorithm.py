@@ -1,0 +1,75 @@
+"""The narrow interface between the one training loop (:mod:`tb3nav.platform.loop`) and an algorithm.
+
+The loop never asks which algorithm it runs. It asks an :class:`Algorithm` for:
+- the env transforms it needs (recurrent-state primers, ...), its replay buffer, and its policies;
+- how many updates are due per env step (``updates_per_env_step``; the loop keeps an exact running count, so the
+  ratio holds whatever the number of parallel robots) and how many random prefill steps come first;
+- one update from one replayed batch, returning detached scalar metrics;
+- a state dict holding every network, optimiser, normaliser and counter of its own.
+
+An algorithm is built by a *builder*, ``builder(cfg, env, device) -> Algorithm``, named in its config as
+``algo.builder: "package.module:function"``. Shapes come from ``env``'s specs (``env.action_spec_unbatched``,
+``env.observation_spec``), never from numbers in the config.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any, Mapping
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import ReplayBuffer
+from torchrl.envs import Transform
+
+__all__ = ["Algorithm"]
+
+
+class Algorithm(abc.ABC):
+    """What the training loop needs from an algorithm (SAC, DDPG, TD3, DreamerV3, ...)."""
+
+    #: Updates due per env step (one env step = one robot's transition). Model-free: the UTD ratio; DreamerV3:
+    #: ``train_ratio / (batch_size * seq_len)``.
+    updates_per_env_step: float = 1.0
+    #: Env steps taken with uniformly random actions before the first update (replay prefill).
+    prefill_steps: int = 0
+
+    def env_transforms(self) -> list[Transform]:
+        """Transforms appended to the batched env before collection and evaluation (e.g. InitTracker and
+        TensorDictPrimer for a recurrent state). Default: none."""
+        return []
+
+    @abc.abstractmethod
+    def make_replay_buffer(self) -> ReplayBuffer:
+        """A fresh replay buffer; the loop ``extend``s it with collector batches shaped ``[N, T]`` and passes what
+        its ``sample()`` returns to :meth:`update`."""
+
+    @property
+    @abc.abstractmethod
+    def collect_policy(self) -> TensorDictModuleBase:
+        """The exploring policy used for collection (the loop runs it under ``ExplorationType.RANDOM``)."""
+
+    @property
+    @abc.abstractmethod
+    def eval_policy(self) -> TensorDictModuleBase:
+        """The deterministic policy used for evaluation (run under ``ExplorationType.DETERMINISTIC``)."""
+
+    def on_collected(self, batch: TensorDictBase, env_steps: int) -> None:  # noqa: B027 - optional hook
+        """Called after each collected batch with the total env steps so far (e.g. to anneal exploration)."""
+
+    @abc.abstractmethod
+    def update(self, batch: TensorDictBase) -> Mapping[str, float]:
+        """One optimisation update from one replayed batch. Returns detached scalar metrics, keyed without a
+        namespace (the loop logs them under ``train/``)."""
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume bit-for-bit: networks, target networks, optimisers, normalisers, counters."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`; raises a clear error on a mismatch."""
+
+    def num_parameters(self) -> dict[str, int]:
+        """Trainable parameter counts: ``{"total": n, <part>: n, ...}``. Default: empty (override)."""
+        return {}

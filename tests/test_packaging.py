@@ -1,0 +1,78 @@
+"""Packaging guards: the repo folders map into the one import package ``tb3nav`` and never shadow the stdlib."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MAPPED = {"platform": "tb3nav/platform", "envs": "tb3nav/envs", "modules": "tb3nav/modules", "recipes": "tb3nav/recipes"}
+
+
+def test_platform_folder_has_no_init():
+    # A platform/__init__.py at the repo root would shadow the standard-library `platform` module.
+    assert not (ROOT / "platform" / "__init__.py").exists()
+
+
+def test_stdlib_platform_and_torch_import_from_repo_root():
+    code = "import platform, torch; platform.system(); import tb3nav.platform.algorithm; print(platform.__file__)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert str(ROOT / "platform") not in out.stdout  # the stdlib module, not our folder
+
+
+def test_code_imports_only_through_tb3nav():
+    pattern = re.compile(r"^\s*(from|import)\s+(platform|envs|modules|recipes|conf)(\.|\s)", re.MULTILINE)
+    offenders = []
+    for folder in [*MAPPED, "tests"]:
+        for path in (ROOT / folder).rglob("*.py"):
+            for match in pattern.finditer(path.read_text()):
+                line = match.group(0).strip()
+                if line.startswith("import platform") and folder != "platform":
+                    continue  # the stdlib module is fine
+                offenders.append(f"{path.relative_to(ROOT)}: {line}")
+    # `import platform` alone (stdlib) is allowed; `from platform.` / `import envs` etc. are not.
+    offenders = [o for o in offenders if not o.endswith("import platform")]
+    assert not offenders, offenders
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    wheels = list(out.glob("tb3nav-*.whl"))
+    assert len(wheels) == 1
+    return wheels[0]
+
+
+def test_wheel_contains_every_python_folder(wheel):
+    names = set(zipfile.ZipFile(wheel).namelist())
+    missing = []
+    for folder, target in MAPPED.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            if "__pycache__" in path.parts:
+                continue
+            rel = path.relative_to(ROOT / folder).as_posix()
+            if f"{target}/{rel}" not in names:
+                missing.append(f"{folder}/{rel}")
+    assert not missing, f"left out of the wheel: {missing}"
+    # Config tree and env assets ship as package data.
+    for path in (ROOT / "conf").rglob("*.yaml"):
+        assert f"tb3nav/conf/{path.relative_to(ROOT / 'conf').as_posix()}" in names
+    assert "tb3nav/envs/assets/stages.json" in names
+
+
+def test_wheel_has_no_generic_top_level_packages(wheel):
+    tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
+    assert not tops & {"platform", "envs", "modules", "recipes", "conf"}, tops

@@ -76,3 +76,28 @@ def test_wheel_contains_every_python_folder(wheel):
 def test_wheel_has_no_generic_top_level_packages(wheel):
     tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
     assert not tops & {"platform", "envs", "modules", "recipes", "conf"}, tops
+
+
+def test_installed_wheel_imports_from_repo_root(wheel, tmp_path):
+    # Install the wheel alone into a target folder and import from the repo root, where the folders named
+    # `platform`, `envs`, ... sit on sys.path[0]: the wheel's `tb3nav.*` must win and stdlib `platform` must work.
+    target = tmp_path / "site"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    code = (
+        "import platform, sys; platform.system();"
+        "import tb3nav.platform.algorithm as a, tb3nav.envs.stages as s;"
+        "from importlib import resources;"
+        "assert resources.files('tb3nav.conf').joinpath('config.yaml').is_file();"
+        "print(a.__file__); print(s.load_stage(6).key)"
+    )
+    env = {"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"}
+    # PYTHONPATH precedes site-packages and the editable install's finder, so the wheel's copy answers.
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert str(target) in out.stdout.splitlines()[0]

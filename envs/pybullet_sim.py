@@ -1,0 +1,567 @@
+"""The PyBullet backend of the navigation env: N TurtleBot3 Burgers in N copies of a stage, one ``DIRECT`` world.
+
+Built for speed along the lines measured on this project's 2-core machines (shared/notes/performance.md):
+
+- **One static triangle mesh per copy** holds the walls and static obstacles (round obstacles as 64-gon prisms).
+  A ray against a mesh costs 0.7–1.1 µs, against a ``GEOM_CYLINDER`` about 5.3 µs, and Bullet's ray-triangle test
+  is exact (no collision margin), so a mesh world reads within 0.12 mm of the true geometry.
+- Stage 6's 13 free-standing walls are separate dynamic bodies (1 kg, inertia from the stage data), restored to their
+  initial pose whenever :meth:`set_poses` touches their copy.
+- **LIDAR** through ``rayTestBatch`` in calls of at most 16,383 rays (16,384 silently returns nothing), split by
+  whole robots, with C-contiguous float64 arrays, ``gc`` disabled around the call and ``np.fromiter`` for the hit
+  fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
+  shape (at most 0.111 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
+  the filter only spares the narrow phase.
+- ``kinematic`` motion integrates :func:`~tb3nav.envs.simulator.unicycle_step` exactly and does **not** move the
+  robot bodies every step: :meth:`clearance` is analytic (below) and :meth:`in_contact` first rules out every robot
+  whose LIDAR axis is farther from all obstacles than the robot's planar footprint radius (0.111 m); only the
+  remaining ones get their body teleported and a PyBullet closest-points query. Exact, and almost free in open
+  space.
+- ``dynamic`` motion drives the URDF's wheel velocity motors (``v, ω`` → wheel speeds through the wheel radius and
+  separation) and steps the physics ``round(duration / physics_dt)`` times per control period (0.15 s = 9 sub-steps
+  at 1/60 s, which tracked the ideal unicycle as well as 1/240 s), with 10 solver iterations.
+
+:meth:`clearance` is computed in closed form in the stage frame from the stage's exact geometry (box edges, true
+circles; stage 6's free walls at their current PyBullet poses in ``dynamic`` mode). A PyBullet closest-point query per
+robot with a thin vertical probe gives the same distance within Bullet's tolerances but costs a Python call per robot;
+the closed form costs one numpy expression for all N robots. It agrees with the mesh the rays see to within the
+64-gon's ±0.09 mm (stage 2's 0.15 m cylinders).
+
+Example:
+    >>> import torch
+    >>> from tb3nav.envs.stages import load_stage
+    >>> from tb3nav.envs.simulator import beam_angles
+    >>> sim = PyBulletSimulator(load_stage("4"), 8, beam_angles(360)[0])
+    >>> sim.set_poses(torch.arange(8), torch.zeros(8, 3, dtype=torch.float64))
+    >>> sim.advance(torch.full((8,), 0.2), torch.zeros(8), 0.15)
+    >>> sim.scan().shape
+    torch.Size([8, 360])
+    >>> sim.close()
+"""
+
+from __future__ import annotations
+
+import functools
+import gc
+import json
+import math
+from importlib import resources
+
+import numpy as np
+import pybullet as p
+import torch
+
+from tb3nav.envs.simulator import NavSimulator, unicycle_step
+from tb3nav.envs.stages import Box, Cylinder, Stage
+
+__all__ = ["PyBulletSimulator", "MAX_RAYS_PER_CALL", "CYLINDER_SIDES"]
+
+#: ``p.MAX_RAY_INTERSECTION_BATCH_SIZE`` says 16,384, but a batch of exactly 16,384 rays returns an empty tuple
+#: without an error (measured, performance.md): stay one below.
+MAX_RAYS_PER_CALL = 16_383
+#: Round obstacles become prisms of this many sides. With the vertices pushed out so the polygon straddles the circle
+#: (see :func:`_polygon_radius`), the largest radial error is r (1 - cos(π/n)) / (1 + cos(π/n)) ≈ 0.09 mm for the
+#: 0.15 m cylinders of stage 2, far inside the 1 mm asked of a head-on ray.
+CYLINDER_SIDES = 64
+#: ``rayTestBatch`` wakes a worker thread per call (60–80 µs on 2 cores, performance.md): below this many rays in a
+#: call, ``ray_threads=0`` casts serially because the worker costs more than it saves.
+SERIAL_RAY_BATCH = 1024
+#: Solver iterations of the dynamic mode: 10 tracked the unicycle as well as the default 50 here (performance.md).
+SOLVER_ITERATIONS = 10
+#: A closest-point distance at or below this counts as touching (Bullet's contact distances carry ~1e-4 m of
+#: numerical slack; its default collision margin is about 1 mm).
+CONTACT_TOLERANCE = 1e-3
+
+_MOTIONS = ("kinematic", "dynamic")
+# Collision groups: the world (meshes, free walls, ground) and the robots; rays test the world only.
+_WORLD_GROUP = 1
+_ROBOT_GROUP = 2
+_ALL = 0xFFFF
+# Friction of the dynamic mode: rubber wheels on the floor grip (Bullet multiplies the two bodies' coefficients);
+# the caster is a free-rolling ball, modelled frictionless so it does not brake turns.
+_WHEEL_FRICTION = 1.0
+_GROUND_FRICTION = 1.0
+_CASTER_FRICTION = 0.0
+# Wheel motors: the Burger's Gazebo diff-drive plugin allows 20 N m (stages.json robot.drive.max_wheel_torque); with
+# it the velocity motor reaches its target within a sub-step and the grip limits the acceleration.
+_WHEEL_TORQUE = 20.0
+
+
+@functools.lru_cache(maxsize=1)
+def _stage_json() -> dict:
+    # The same package data tb3nav.envs.stages reads; needed here for the free walls' inertia, which Box omits.
+    return json.loads(resources.files("tb3nav.envs").joinpath("assets", "stages.json").read_text())
+
+
+def _inertia_diag(stage_key: str, box: Box) -> tuple[float, float, float]:
+    """The free wall's inertia diagonal from the stage data (stages.json ``inertia_diag``), else a solid box's."""
+    for o in _stage_json()["stages"][stage_key]["obstacles"]:
+        if o.get("name") == box.name and "inertia_diag" in o:
+            return tuple(float(v) for v in o["inertia_diag"])
+    lx, ly, h = box.size
+    m = box.mass
+    return (m / 12 * (ly**2 + h**2), m / 12 * (lx**2 + h**2), m / 12 * (lx**2 + ly**2))
+
+
+def _polygon_radius(radius: float, sides: int) -> float:
+    """Vertex radius of a regular polygon whose vertices lie as far outside the circle as its edge midpoints lie
+    inside it, halving the worst radial error of an inscribed polygon."""
+    return radius * 2.0 / (1.0 + math.cos(math.pi / sides))
+
+
+def _yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+def _rest_z_center(box: Box) -> float:
+    """A free wall's height at rest. Stage 6's ``inner_wall_big2`` is listed floating (z 0.35–0.65 m, non-static,
+    1 kg): Gazebo drops it under gravity in the first ~0.25 s after every reset, so its rest pose is on the floor;
+    placing it there keeps the kinematic and dynamic modes (and the scan plane) in agreement."""
+    lo = box.z_center - box.size[2] / 2
+    return box.size[2] / 2 if lo > 0 else box.z_center
+
+
+def _prism_triangles(outline: list[tuple[float, float]], z0: float, z1: float, first: int):
+    """Vertices and triangle indices of a vertical prism over a convex counter-clockwise ``outline``: the side faces
+    (which the rays and contacts meet) and the top cap (so nothing can be dropped into an obstacle)."""
+    k = len(outline)
+    verts = [(x, y, z0) for x, y in outline] + [(x, y, z1) for x, y in outline]
+    tris = []
+    for i in range(k):
+        j = (i + 1) % k
+        a, b, c, d = first + i, first + j, first + k + j, first + k + i
+        tris += [a, b, c, a, c, d]
+    for i in range(1, k - 1):  # top cap as a fan
+        tris += [first + k, first + k + i, first + k + i + 1]
+    return verts, tris
+
+
+def _segments_of(boxes: list[tuple[float, float, float, float, float]]) -> np.ndarray:
+    """``[4 * len(boxes), 4]`` edges (x0, y0, x1, y1) of planar boxes given as (cx, cy, hx, hy, yaw)."""
+    out = []
+    for cx, cy, hx, hy, yaw in boxes:
+        c, s = math.cos(yaw), math.sin(yaw)
+        corners = [(cx + c * lx - s * ly, cy + s * lx + c * ly) for lx, ly in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))]
+        for i in range(4):
+            (x0, y0), (x1, y1) = corners[i], corners[(i + 1) % 4]
+            out.append((x0, y0, x1, y1))
+    return np.asarray(out, dtype=np.float64).reshape(-1, 4)
+
+
+def _distance_to_segments(px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Planar distance from points ``[N]`` to segments ``[S, 4]`` (shared) or ``[N, S, 4]`` (per point): ``[N, S]``."""
+    x0, y0, x1, y1 = (seg[..., i] for i in range(4))
+    ex, ey = x1 - x0, y1 - y0
+    dx, dy = px[:, None] - x0, py[:, None] - y0
+    t = np.clip((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+    return np.hypot(dx - t * ex, dy - t * ey)
+
+
+def _inside_boxes(px: np.ndarray, py: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether each point ``[N]`` lies inside any planar box ``[K, 5]`` or ``[N, K, 5]`` (cx, cy, hx, hy, yaw)."""
+    cx, cy, hx, hy, yaw = (boxes[..., i] for i in range(5))
+    dx, dy = px[:, None] - cx, py[:, None] - cy
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx, ly = c * dx + s * dy, -s * dx + c * dy
+    return ((np.abs(lx) < hx) & (np.abs(ly) < hy)).any(axis=1)
+
+
+class PyBulletSimulator(NavSimulator):
+    """N TurtleBot3 Burgers, each in its own copy of ``stage``, in one PyBullet ``DIRECT`` world.
+
+    Args:
+        stage: the stage every copy holds (:func:`tb3nav.envs.stages.load_stage`).
+        num_robots: N.
+        beam_angles: ``[B]`` angles (rad, relative to the heading, counter-clockwise) of the rays :meth:`scan` casts.
+        motion: ``"kinematic"`` (exact unicycle integration; PyBullet for rays and contacts) or ``"dynamic"``
+            (wheel velocity motors on the URDF, physics sub-steps of ``physics_dt``).
+        physics_dt: sub-step of the dynamic mode in seconds, in (0, 0.05]. Each :meth:`advance` runs
+            ``round(duration / physics_dt)`` sub-steps of exactly ``duration / count`` so simulated time per control
+            period is fixed. 1/60 s tracked the unicycle as well as 1/240 s; 1/30 s drifted in yaw (performance.md).
+        ray_threads: ``numThreads`` of ``rayTestBatch``: 0 lets Bullet use all cores (calls under 1,024 rays are
+            cast serially, as the worker's wake-up costs more than it saves there), 1 serial, k > 1 that many.
+        device: must be cpu (PyBullet's tensors live there).
+
+    Poses are float64 ``[N, 3]`` (x, y, yaw) in the stage frame; scans float32 ``[N, B]``; both on cpu.
+
+    Example:
+        >>> sim = PyBulletSimulator(load_stage("2"), 4, beam_angles(10)[0], motion="dynamic")
+        >>> sim.set_poses(torch.arange(4), torch.zeros(4, 3, dtype=torch.float64))
+        >>> sim.advance(torch.full((4,), 0.22), torch.zeros(4), 0.15)
+        >>> sim.poses()[:, 0]  # about 0.033 m each
+    """
+
+    def __init__(
+        self,
+        stage: Stage,
+        num_robots: int,
+        beam_angles: torch.Tensor,
+        *,
+        motion: str = "kinematic",
+        physics_dt: float = 1.0 / 60.0,
+        ray_threads: int = 0,
+        device: str | torch.device = "cpu",
+    ):
+        self._client = None  # set first: close() (from __del__) must work even if validation fails below
+        if motion not in _MOTIONS:
+            raise ValueError(f"env.motion: {motion!r} is not one of {', '.join(map(repr, _MOTIONS))}")
+        if not (isinstance(physics_dt, (int, float)) and math.isfinite(physics_dt) and 0.0 < physics_dt <= 0.05):
+            raise ValueError(f"env.physics_dt: must be a number in (0, 0.05] seconds, got {physics_dt!r}")
+        if isinstance(ray_threads, bool) or not isinstance(ray_threads, int) or ray_threads < 0:
+            raise ValueError(f"env.ray_threads: must be an int >= 0 (0: all cores), got {ray_threads!r}")
+        if torch.device(device).type != "cpu":
+            raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
+        if not isinstance(num_robots, int) or isinstance(num_robots, bool) or num_robots < 1:
+            raise ValueError(f"env.num_robots: must be an int >= 1, got {num_robots!r}")
+        beam_angles = torch.as_tensor(beam_angles)
+        if beam_angles.ndim != 1 or beam_angles.numel() == 0 or beam_angles.numel() > MAX_RAYS_PER_CALL:
+            raise ValueError(
+                f"env.beams: beam_angles must be a 1-D tensor of 1..{MAX_RAYS_PER_CALL} angles, got shape "
+                f"{tuple(beam_angles.shape)}"
+            )
+        super().__init__(stage, num_robots, beam_angles, device="cpu")
+        self.motion = motion
+        self.physics_dt = float(physics_dt)
+        self.ray_threads = ray_threads
+        f = self.facts
+        self._range_min = float(f.lidar_range_min)
+        self._range_max = float(f.lidar_range_max)
+        self._mount_x, self._mount_y, self._scan_z = (float(v) for v in f.lidar_mount)
+        # The closed form is exact at every distance; report up to the LIDAR's range.
+        self.clearance_cap = self._range_max
+        self._footprint_radius = self._planar_footprint_radius()
+        self._beams = self.beam_angles.numpy().astype(np.float64)
+        self._robots_per_call = MAX_RAYS_PER_CALL // len(self._beams)
+
+        self._client = p.connect(p.DIRECT)
+        cid = self._client
+        p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_dt, numSolverIterations=SOLVER_ITERATIONS, physicsClientId=cid
+        )
+        self._build_world()
+        self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)
+        self._poses[:] = torch.tensor(stage.start_pose, dtype=torch.float64)
+        self._poses[:, 2] = torch.atan2(torch.sin(self._poses[:, 2]), torch.cos(self._poses[:, 2]))
+        self._body_synced = np.zeros(self.num_robots, dtype=bool)  # kinematic: robot body at the stored pose?
+        self._clearance_cache: torch.Tensor | None = None
+        self._wall_segments_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self.set_poses(torch.arange(self.num_robots), self._poses.clone())
+
+    # ------------------------------------------------------------------ world
+    def _planar_footprint_radius(self) -> float:
+        """Farthest point of the robot's collision shapes from the LIDAR axis in the plane (URDF geometry): the wheels'
+        outer corners at hypot(0.065, 0.089) = 0.110 m. Farther from every obstacle than this, no contact is
+        possible (every obstacle is a vertical prism spanning the robot's height)."""
+        f = self.facts
+        mx, my = self._mount_x, self._mount_y
+        pts = []
+        bx, by = f.base_box_center[0], f.base_box_center[1]
+        hx, hy = f.base_box_size[0] / 2, f.base_box_size[1] / 2
+        pts += [(bx + sx * hx, by + sy * hy) for sx in (-1, 1) for sy in (-1, 1)]
+        half_sep, r, w = f.wheel_separation / 2, f.wheel_radius, f.wheel_width / 2
+        pts += [(sx * r, sy * (half_sep + w)) for sx in (-1, 1) for sy in (-1, 1)]
+        radius = max(math.hypot(x - mx, y - my) for x, y in pts)
+        # LIDAR housing r 0.0508 centred 0.012 m ahead of the scan origin; rear caster r 0.005 at x -0.081.
+        return max(radius, 0.0508 + 0.012, math.hypot(-0.081 - mx, 0.0) + 0.005)
+
+    def _build_world(self) -> None:
+        cid, stage = self._client, self.stage
+        extent = stage.extent
+        width, height = extent[1] - extent[0], extent[3] - extent[2]
+        # Copies on a square grid, the gap between neighbouring arenas longer than a whole ray, so no ray (at most
+        # range_max from a LIDAR inside its arena) and no contact can reach another copy.
+        spacing = max(width, height) + self._range_max + 1.0
+        cols = math.ceil(math.sqrt(self.num_robots))
+        self._offsets = np.array(
+            [((i % cols) * spacing, (i // cols) * spacing) for i in range(self.num_robots)], dtype=np.float64
+        )
+
+        # --- static geometry: one triangle mesh shared by all copies (placed at each copy's offset)
+        verts, tris = [], []
+        planar_boxes, circles = [], []
+        for b in stage.boxes:
+            if not b.static:
+                continue
+            v, t = _prism_triangles(b.corners(), *b.z_range, first=len(verts))
+            verts += v
+            tris += t
+            if b.z_range[0] <= self._scan_z <= b.z_range[1]:
+                planar_boxes.append((b.center[0], b.center[1], b.size[0] / 2, b.size[1] / 2, b.yaw))
+        for c in stage.cylinders:
+            rv = _polygon_radius(c.radius, CYLINDER_SIDES)
+            outline = [
+                (c.center[0] + rv * math.cos(2 * math.pi * k / CYLINDER_SIDES),
+                 c.center[1] + rv * math.sin(2 * math.pi * k / CYLINDER_SIDES))
+                for k in range(CYLINDER_SIDES)
+            ]
+            v, t = _prism_triangles(outline, *c.z_range, first=len(verts))
+            verts += v
+            tris += t
+            if c.z_range[0] <= self._scan_z <= c.z_range[1]:
+                circles.append((c.center[0], c.center[1], c.radius))
+        self._static_boxes = np.asarray(planar_boxes, dtype=np.float64).reshape(-1, 5)
+        self._static_segments = _segments_of(planar_boxes)
+        self._circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
+
+        mesh_shape = p.createCollisionShape(
+            p.GEOM_MESH, vertices=verts, indices=tris, flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=cid
+        )
+        self._meshes = []
+        for ox, oy in self._offsets:
+            body = p.createMultiBody(0.0, mesh_shape, basePosition=(ox, oy, 0.0), physicsClientId=cid)
+            p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
+            self._meshes.append(body)
+
+        # --- ground: only the dynamic mode needs a floor. One thin box per copy rather than a GEOM_PLANE, whose
+        # unbounded box would enter every ray's broad phase; this one's top is at z = 0, far below the scan plane.
+        self._grounds = []
+        if self.motion == "dynamic":
+            half = (width / 2 + 0.5, height / 2 + 0.5, 0.05)
+            ground_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
+            cx, cy = (extent[0] + extent[1]) / 2, (extent[2] + extent[3]) / 2
+            for ox, oy in self._offsets:
+                body = p.createMultiBody(0.0, ground_shape, basePosition=(ox + cx, oy + cy, -0.05), physicsClientId=cid)
+                p.changeDynamics(body, -1, lateralFriction=_GROUND_FRICTION, physicsClientId=cid)
+                p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
+                self._grounds.append(body)
+
+        # --- stage 6's free walls: one body each per copy
+        self._free_walls = list(stage.dynamic_boxes)
+        self._free_rest = [
+            (b.center[0], b.center[1], _rest_z_center(b), _yaw_quaternion(b.yaw)) for b in self._free_walls
+        ]
+        self._free_planar = np.asarray(
+            [(b.center[0], b.center[1], b.size[0] / 2, b.size[1] / 2, b.yaw) for b in self._free_walls],
+            dtype=np.float64,
+        ).reshape(-1, 5)
+        self._free_bodies = np.zeros((self.num_robots, len(self._free_walls)), dtype=np.int64)
+        shapes = [
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=[s / 2 for s in b.size], physicsClientId=cid)
+            for b in self._free_walls
+        ]
+        for i, (ox, oy) in enumerate(self._offsets):
+            for k, (b, shape) in enumerate(zip(self._free_walls, shapes)):
+                x, y, z, q = self._free_rest[k]
+                body = p.createMultiBody(b.mass, shape, basePosition=(ox + x, oy + y, z), baseOrientation=q,
+                                         physicsClientId=cid)
+                p.changeDynamics(body, -1, localInertiaDiagonal=_inertia_diag(stage.key, b), physicsClientId=cid)
+                p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
+                self._free_bodies[i, k] = body
+
+        # --- robots
+        self._robots = []
+        with resources.as_file(resources.files("tb3nav.envs").joinpath("assets", "turtlebot3_burger.urdf")) as urdf:
+            for ox, oy in self._offsets:
+                body = p.loadURDF(str(urdf), basePosition=(ox, oy, 0.0), flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                  physicsClientId=cid)
+                self._robots.append(body)
+        joint_names = {
+            p.getJointInfo(self._robots[0], j, physicsClientId=cid)[1].decode(): j
+            for j in range(p.getNumJoints(self._robots[0], physicsClientId=cid))
+        }
+        self._wheel_joints = [joint_names["wheel_left_joint"], joint_names["wheel_right_joint"]]
+        caster = joint_names["caster_back_joint"]
+        for body in self._robots:
+            for link in range(-1, p.getNumJoints(body, physicsClientId=cid)):
+                p.setCollisionFilterGroupMask(body, link, _ROBOT_GROUP, _ALL, physicsClientId=cid)
+            # No air drag on the robot (Bullet's default damping of 0.04 would slow it against the unicycle).
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+            for j in self._wheel_joints:
+                p.changeDynamics(body, j, lateralFriction=_WHEEL_FRICTION, rollingFriction=0.0,
+                                 spinningFriction=0.0, physicsClientId=cid)
+            p.changeDynamics(body, caster, lateralFriction=_CASTER_FRICTION, physicsClientId=cid)
+
+    # ------------------------------------------------------------------ NavSimulator
+    def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
+        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
+        poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
+        if ids.numel() != poses.shape[0]:
+            raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
+        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
+            raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
+        yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
+        poses = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
+        self._poses[ids] = poses
+        cid = self._client
+        for i, (x, y, th) in zip(ids.tolist(), poses.tolist()):
+            if self.motion == "dynamic":
+                body = self._robots[i]
+                ox, oy = self._offsets[i]
+                p.resetBasePositionAndOrientation(body, (ox + x, oy + y, 0.0), _yaw_quaternion(th),
+                                                  physicsClientId=cid)
+                p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
+                for j in self._wheel_joints:
+                    p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
+                # In kinematic mode nothing is ever stepped, so the free walls cannot have moved.
+                self._restore_free_walls(i)
+            else:
+                self._body_synced[i] = False
+        self._clearance_cache = None
+        self._wall_segments_cache = None
+
+    def _restore_free_walls(self, copy: int) -> None:
+        cid = self._client
+        ox, oy = self._offsets[copy]
+        for k, (x, y, z, q) in enumerate(self._free_rest):
+            body = int(self._free_bodies[copy, k])
+            p.resetBasePositionAndOrientation(body, (ox + x, oy + y, z), q, physicsClientId=cid)
+            p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
+
+    def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
+        linear = torch.as_tensor(linear, dtype=torch.float64).reshape(-1)
+        angular = torch.as_tensor(angular, dtype=torch.float64).reshape(-1)
+        if linear.numel() != self.num_robots or angular.numel() != self.num_robots:
+            raise ValueError(
+                f"advance: linear and angular must hold {self.num_robots} values, got {linear.numel()} and "
+                f"{angular.numel()}"
+            )
+        if not duration > 0:
+            raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
+        self._clearance_cache = None
+        self._wall_segments_cache = None
+        if self.motion == "kinematic":
+            self._poses = unicycle_step(self._poses, linear, angular, float(duration))
+            self._body_synced[:] = False
+            return
+        self._advance_dynamic(linear.numpy(), angular.numpy(), float(duration))
+
+    def _advance_dynamic(self, linear: np.ndarray, angular: np.ndarray, duration: float) -> None:
+        cid, f = self._client, self.facts
+        # Differential drive: the left wheel (at +y) runs at v - ω s/2, the right at v + ω s/2 (s = separation).
+        half_sep, radius = f.wheel_separation / 2, f.wheel_radius
+        left = (linear - angular * half_sep) / radius
+        right = (linear + angular * half_sep) / radius
+        forces = [_WHEEL_TORQUE, _WHEEL_TORQUE]
+        for body, wl, wr in zip(self._robots, left.tolist(), right.tolist()):
+            p.setJointMotorControlArray(body, self._wheel_joints, p.VELOCITY_CONTROL, targetVelocities=[wl, wr],
+                                        forces=forces, physicsClientId=cid)
+        substeps = max(1, round(duration / self.physics_dt))
+        p.setPhysicsEngineParameter(fixedTimeStep=duration / substeps, physicsClientId=cid)
+        for _ in range(substeps):
+            p.stepSimulation(physicsClientId=cid)
+        out = np.empty((self.num_robots, 3), dtype=np.float64)
+        for i, body in enumerate(self._robots):
+            (x, y, _), (qx, qy, qz, qw) = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+            out[i] = (x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
+        out[:, :2] -= self._offsets
+        self._poses = torch.from_numpy(out)
+
+    def poses(self) -> torch.Tensor:
+        return self._poses.clone()
+
+    def _lidar_origins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """LIDAR axis (x, y) in the stage frame and the headings, as numpy ``[N]`` arrays."""
+        x, y, th = self._poses.numpy().T
+        c, s = np.cos(th), np.sin(th)
+        return x + c * self._mount_x - s * self._mount_y, y + s * self._mount_x + c * self._mount_y, th
+
+    def scan(self) -> torch.Tensor:
+        lx, ly, th = self._lidar_origins()
+        n, b = self.num_robots, len(self._beams)
+        ang = th[:, None] + self._beams[None, :]
+        c, s = np.cos(ang), np.sin(ang)
+        wx = (lx + self._offsets[:, 0])[:, None]
+        wy = (ly + self._offsets[:, 1])[:, None]
+        ray_from = np.empty((n, b, 3), dtype=np.float64)
+        ray_to = np.empty((n, b, 3), dtype=np.float64)
+        ray_from[..., 0] = wx + self._range_min * c
+        ray_from[..., 1] = wy + self._range_min * s
+        ray_from[..., 2] = self._scan_z
+        ray_to[..., 0] = wx + self._range_max * c
+        ray_to[..., 1] = wy + self._range_max * s
+        ray_to[..., 2] = self._scan_z
+        ray_from = ray_from.reshape(n * b, 3)
+        ray_to = ray_to.reshape(n * b, 3)
+        fractions = np.empty(n * b, dtype=np.float64)
+        step = self._robots_per_call * b
+        gc_was_enabled = gc.isenabled()
+        gc.disable()  # the result is n*b small tuples: a gc pass in the middle of building them costs ~0.1 µs/ray
+        try:
+            for start in range(0, n * b, step):
+                stop = min(start + step, n * b)
+                threads = self.ray_threads
+                if threads == 0 and stop - start < SERIAL_RAY_BATCH:
+                    threads = 1
+                hits = p.rayTestBatch(
+                    ray_from[start:stop], ray_to[start:stop], numThreads=threads,
+                    collisionFilterMask=_WORLD_GROUP, physicsClientId=self._client,
+                )
+                if len(hits) != stop - start:  # pragma: no cover - the silent failure this split avoids
+                    raise RuntimeError(f"rayTestBatch returned {len(hits)} results for {stop - start} rays")
+                fractions[start:stop] = np.fromiter((h[2] for h in hits), dtype=np.float64, count=stop - start)
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+        # A miss has fraction 1.0, i.e. range_max.
+        ranges = self._range_min + fractions * (self._range_max - self._range_min)
+        return torch.from_numpy(ranges.reshape(n, b).astype(np.float32))
+
+    def _free_wall_planar(self) -> np.ndarray:
+        """``[N, K, 5]`` (cx, cy, hx, hy, yaw) of each copy's free walls in the stage frame."""
+        k = len(self._free_walls)
+        if self.motion == "kinematic":  # never stepped: still at rest
+            return np.broadcast_to(self._free_planar, (self.num_robots, k, 5))
+        out = np.empty((self.num_robots, k, 5), dtype=np.float64)
+        out[..., 2:4] = self._free_planar[:, 2:4]
+        cid = self._client
+        for i in range(self.num_robots):
+            ox, oy = self._offsets[i]
+            for j in range(k):
+                (x, y, _), (qx, qy, qz, qw) = p.getBasePositionAndOrientation(int(self._free_bodies[i, j]),
+                                                                              physicsClientId=cid)
+                out[i, j, 0], out[i, j, 1] = x - ox, y - oy
+                out[i, j, 4] = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        return out
+
+    def clearance(self) -> torch.Tensor:
+        if self._clearance_cache is not None:
+            return self._clearance_cache.clone()
+        px, py, _ = self._lidar_origins()
+        dist = np.full(self.num_robots, self.clearance_cap, dtype=np.float64)
+        inside = np.zeros(self.num_robots, dtype=bool)
+        if len(self._static_segments):
+            dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segments).min(axis=1))
+            inside |= _inside_boxes(px, py, self._static_boxes)
+        if len(self._circles):
+            centre = np.hypot(px[:, None] - self._circles[:, 0], py[:, None] - self._circles[:, 1])
+            dist = np.minimum(dist, np.abs(centre - self._circles[:, 2]).min(axis=1))
+            inside |= (centre < self._circles[:, 2]).any(axis=1)
+        if len(self._free_walls):
+            planar = self._free_wall_planar()
+            seg = np.stack([_segments_of(list(map(tuple, planar[i]))) for i in range(self.num_robots)]) \
+                if self.motion == "dynamic" else _segments_of(list(map(tuple, self._free_planar)))
+            dist = np.minimum(dist, _distance_to_segments(px, py, seg).min(axis=1))
+            inside |= _inside_boxes(px, py, planar)
+        # The LIDAR axis inside an obstacle (only after a teleport or a deep push): nothing is farther from safe.
+        dist[inside] = 0.0
+        self._clearance_cache = torch.from_numpy(np.minimum(dist, self.clearance_cap))
+        return self._clearance_cache.clone()
+
+    def in_contact(self) -> torch.Tensor:
+        clearance = self.clearance().numpy()
+        contact = clearance <= 0.0
+        candidates = np.flatnonzero((clearance < self._footprint_radius + CONTACT_TOLERANCE) & ~contact)
+        cid = self._client
+        for i in candidates.tolist():
+            body = self._robots[i]
+            if self.motion == "kinematic" and not self._body_synced[i]:
+                x, y, th = self._poses[i].tolist()
+                ox, oy = self._offsets[i]
+                p.resetBasePositionAndOrientation(body, (ox + x, oy + y, 0.0), _yaw_quaternion(th),
+                                                  physicsClientId=cid)
+                self._body_synced[i] = True
+            others = [self._meshes[i], *self._free_bodies[i].tolist()]
+            contact[i] = any(
+                pt[8] <= CONTACT_TOLERANCE
+                for other in others
+                for pt in p.getClosestPoints(body, int(other), CONTACT_TOLERANCE, physicsClientId=cid)
+            )
+        return torch.from_numpy(contact)
+
+    def close(self) -> None:
+        if getattr(self, "_client", None) is not None:
+            try:
+                p.disconnect(physicsClientId=self._client)
+            finally:
+                self._client = None

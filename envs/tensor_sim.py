@@ -1,0 +1,376 @@
+"""A batched, analytic simulator backend: N TurtleBot3 Burgers as torch tensors, on CPU or GPU.
+
+Every obstacle of the six stages is a vertical prism spanning the scan plane (walls and boxes of any yaw, and
+cylinders), so the LIDAR, the clearance and the contact test have exact planar answers. This backend computes them
+with tensor algebra instead of a physics engine:
+
+- **Motion**: the exact unicycle integration :func:`tb3nav.envs.simulator.unicycle_step` on float64 poses, the
+  same function PyBullet's ``kinematic`` mode calls, so the two backends agree to rounding.
+- **LIDAR**: every box is packed at init into its four edges, oriented counter-clockwise, in one ``[S, 4]`` tensor;
+  cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
+  the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
+  directions fixed in the robot frame, both cross products are one ``[k, 2] @ [2, B]`` matrix product per robot.
+  Only *front* faces are kept (``A x B < 0``: the origin lies outside the face's line), which is both the culling
+  that halves the work and the rule Bullet's convex shapes follow: a ray whose start point lies inside an obstacle
+  does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a surface nearer than that is invisible)
+  and a ray that meets nothing reads ``range_max``. Cylinders use the entry root of the ray-circle equation,
+  written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that it stays accurate near tangency.
+- **Culling**: a grid of 0.25 m cells over the arena (plus a ``range_max`` margin) lists, per cell, the edges that
+  can be a front face within ``range_max`` of some point of the cell, and the boxes within reach of the robot's
+  footprint or of the clearance cap. Each robot gathers its cell's fixed-size candidate lists, so the shapes never
+  depend on the data (no host synchronisation: the step runs unchanged on CUDA). The lists are conservative by
+  construction, so culling changes no result.
+- **Clearance**: exact planar distance from the LIDAR origin to the nearest box (in the box frame) or cylinder
+  surface, capped at :attr:`clearance_cap` = 0.5 m.
+- **Contact**: the Burger's collision footprint from :func:`tb3nav.envs.stages.robot_facts` (base box
+  0.14 x 0.14 m centred at x = -0.032 m, plus the two wheels, 0.066 x 0.018 m rectangles at y = +/-0.08 m) against
+  every box by the separating-axis test and every cylinder by the rectangle-circle distance; touching counts.
+
+**Stage 6's free-standing walls are static in this backend**: the robot cannot push them, they stay at their
+initial poses (``inner_wall_big2`` in its resting pose, spanning the scan plane), and ``set_poses`` has nothing to
+restore. Stage 3's rotating wall is also taken at its initial yaw (its rotation is off by default in the data).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from tb3nav.envs.simulator import NavSimulator, unicycle_step
+from tb3nav.envs.stages import Box, Cylinder, Stage
+
+__all__ = ["TensorSimulator"]
+
+#: side of the culling grid's square cells (m); 0.25 m keeps the candidate lists short without many cells.
+CULL_CELL = 0.25
+#: a box edge stands for a point far away: padding for the fixed-size candidate lists, never hit, never near.
+_FAR = 1.0e6
+
+
+def _box_rows(boxes: tuple[Box, ...]) -> torch.Tensor:
+    """``[M, 6]`` float64 (cx, cy, cos yaw, sin yaw, half x, half y)."""
+    rows = [(b.center[0], b.center[1], math.cos(b.yaw), math.sin(b.yaw), b.size[0] / 2, b.size[1] / 2) for b in boxes]
+    return torch.tensor(rows, dtype=torch.float64).reshape(-1, 6)
+
+
+def _box_edges(boxes: tuple[Box, ...]) -> torch.Tensor:
+    """``[4M, 4]`` float64 edges (x0, y0, x1, y1), counter-clockwise around each box (outward normal on the right)."""
+    edges = []
+    for b in boxes:
+        c = b.corners()
+        for i in range(4):
+            edges.append((*c[i], *c[(i + 1) % 4]))
+    return torch.tensor(edges, dtype=torch.float64).reshape(-1, 4)
+
+
+def _point_segment_distance(points: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """``[P, E]`` distance from points ``[P, 2]`` to segments ``[E, 4]``."""
+    a = edges[None, :, 0:2]
+    e = edges[None, :, 2:4] - a
+    rel = points[:, None, :] - a
+    u = ((rel * e).sum(-1) / (e * e).sum(-1).clamp_min(1e-300)).clamp(0.0, 1.0)
+    return (rel - u[..., None] * e).norm(dim=-1)
+
+
+def _point_box_surface_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
+    """Distance from points to the boundary of boxes (``boxes`` as in :func:`_box_rows`, broadcast against px, py)."""
+    cx, cy, c, s, hx, hy = boxes.unbind(-1)
+    dx, dy = px - cx, py - cy
+    qx = (c * dx + s * dy).abs() - hx  # > 0: outside the slab along the box's x axis
+    qy = (-s * dx + c * dy).abs() - hy
+    outside = torch.hypot(qx.clamp_min(0.0), qy.clamp_min(0.0))
+    inside = -torch.maximum(qx, qy)  # depth below the nearest face, for a point inside
+    return torch.where((qx > 0) | (qy > 0), outside, inside)
+
+
+def _pad_lists(flags: torch.Tensor, pad_index: int) -> torch.Tensor:
+    """Rows of a ``[G, M]`` bool table as index lists ``[G, K]`` (K = the longest row), padded with ``pad_index``."""
+    width = max(int(flags.sum(1).max().item()) if flags.numel() else 0, 1)
+    order = torch.argsort((~flags).to(torch.int8), dim=1, stable=True)[:, :width]
+    keep = torch.gather(flags, 1, order)
+    return torch.where(keep, order, torch.full_like(order, pad_index))
+
+
+class TensorSimulator(NavSimulator):
+    """N Burgers in N copies of one stage, simulated with analytic geometry on torch tensors.
+
+    Implements :class:`tb3nav.envs.simulator.NavSimulator` (see its conventions). Kinematic only: poses follow the
+    exact unicycle (:func:`tb3nav.envs.simulator.unicycle_step`) and pass through obstacles; the env reads
+    :meth:`clearance` / :meth:`in_contact` to end an episode. **Stage 6's free-standing walls are static here**
+    (they cannot be pushed and stay at their initial poses). Obstacles are treated as vertical prisms spanning the
+    scan plane and the footprint's height. See the module docstring for the algorithms.
+
+    Args:
+        stage: the stage every copy holds (:func:`tb3nav.envs.stages.load_stage`).
+        num_robots: N >= 1.
+        beam_angles: ``[B]`` angles (rad, relative to the heading, counter-clockwise) that :meth:`scan` casts.
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"`` or a :class:`torch.device`; every tensor lives there.
+        ray_dtype: ``torch.float32`` (default, fast; ranges within a few 1e-7 m of float64 on the stages'
+            scale) or ``torch.float64``. Poses are always float64. :meth:`scan` returns this dtype.
+        chunk_elements: upper bound on the size of one ray-casting temporary (robots x candidate edges x beams);
+            robots are processed in chunks of that size so the temporaries stay in cache.
+
+    Example:
+        >>> from tb3nav.envs.stages import load_stage
+        >>> from tb3nav.envs.simulator import beam_angles
+        >>> sim = TensorSimulator(load_stage("4"), 64, beam_angles(360)[0])
+        >>> sim.set_poses(torch.arange(64), torch.zeros(64, 3, dtype=torch.float64))
+        >>> sim.advance(torch.full((64,), 0.2), torch.zeros(64), 0.15)
+        >>> sim.scan().shape
+        torch.Size([64, 360])
+    """
+
+    def __init__(
+        self,
+        stage: Stage,
+        num_robots: int,
+        beam_angles: torch.Tensor,
+        *,
+        device: str | torch.device = "cpu",
+        ray_dtype: torch.dtype = torch.float32,
+        chunk_elements: int = 1 << 20,
+    ):
+        if not isinstance(stage, Stage):
+            raise ValueError(f"stage: expected a tb3nav.envs.stages.Stage (load_stage(name)), got {type(stage).__name__}")
+        if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < 1:
+            raise ValueError(f"num_robots: must be an int >= 1, got {num_robots!r}")
+        if not isinstance(beam_angles, torch.Tensor) or beam_angles.ndim != 1 or beam_angles.numel() < 1:
+            raise ValueError(f"beam_angles: must be a 1-D tensor of at least one angle, got {beam_angles!r}")
+        if not torch.isfinite(beam_angles).all():
+            raise ValueError("beam_angles: every angle must be finite")
+        if ray_dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"ray_dtype: {ray_dtype!r} is not one of torch.float32, torch.float64")
+        if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1:
+            raise ValueError(f"chunk_elements: must be an int >= 1, got {chunk_elements!r}")
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(f"device: {device!r} is not a torch device ('cpu', 'cuda', 'cuda:0', ...)") from err
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device: {device} requested but CUDA is not available; use 'cpu'")
+        super().__init__(stage, num_robots, beam_angles, device=device)
+        self.ray_dtype = ray_dtype
+        self.chunk_elements = chunk_elements
+        f = self.facts
+        self.range_min = float(f.lidar_range_min)
+        self.range_max = float(f.lidar_range_max)
+        self.lidar_offset = (float(f.lidar_mount[0]), float(f.lidar_mount[1]))
+        self.clearance_cap = 0.5
+
+        dev, f64 = self.device, torch.float64
+        boxes = stage.boxes
+        cylinders = stage.cylinders
+        # --- obstacles, packed once: boxes [M, 6], edges [S, 4], cylinders [C, 3]; each gets a far padding row.
+        box_rows = _box_rows(boxes)
+        edges = _box_edges(boxes)
+        cyl = torch.tensor([(c.center[0], c.center[1], c.radius) for c in cylinders], dtype=f64).reshape(-1, 3)
+        self.num_boxes, self.num_edges, self.num_cylinders = box_rows.shape[0], edges.shape[0], cyl.shape[0]
+
+        # --- the robot's collision footprint, rectangles in the base frame: (centre x, centre y, half x, half y).
+        bx, by = f.base_box_center[0], f.base_box_center[1]
+        parts = [(bx, by, f.base_box_size[0] / 2, f.base_box_size[1] / 2)]
+        half_sep = f.wheel_separation / 2
+        for side in (1.0, -1.0):  # wheels: the cylinder's footprint, 2r along x by the width along y
+            parts.append((0.0, side * half_sep, f.wheel_radius, f.wheel_width / 2))
+        footprint = torch.tensor(parts, dtype=f64)
+        # radius of the footprint about the LIDAR origin: beyond it no contact is possible.
+        lx, ly = self.lidar_offset
+        corners_x = footprint[:, 0:1] + footprint[:, 2:3] * torch.tensor([[1.0, -1.0, -1.0, 1.0]], dtype=f64)
+        corners_y = footprint[:, 1:2] + footprint[:, 3:4] * torch.tensor([[1.0, 1.0, -1.0, -1.0]], dtype=f64)
+        self.footprint_radius = float(torch.hypot(corners_x - lx, corners_y - ly).max())
+
+        # --- culling grid over the walls' extent plus range_max: outside it no edge is within range_max.
+        xmin, xmax, ymin, ymax = stage.extent
+        margin = self.range_max + CULL_CELL
+        self._grid_origin = (xmin - margin, ymin - margin)
+        self._grid_shape = (
+            int(math.ceil((xmax - xmin + 2 * margin) / CULL_CELL)),
+            int(math.ceil((ymax - ymin + 2 * margin) / CULL_CELL)),
+        )
+        gx, gy = self._grid_shape
+        ix, iy = torch.meshgrid(torch.arange(gx, dtype=f64), torch.arange(gy, dtype=f64), indexing="ij")
+        centres = torch.stack(
+            [self._grid_origin[0] + (ix.reshape(-1) + 0.5) * CULL_CELL, self._grid_origin[1] + (iy.reshape(-1) + 0.5) * CULL_CELL],
+            dim=-1,
+        )  # [G, 2]
+        half_diag = CULL_CELL * math.sqrt(0.5) + 1e-6
+        slack = 1e-6
+        if self.num_edges:
+            edge_dist = _point_segment_distance(centres, edges)  # [G, S]
+            cell_corners = centres[:, None, :] + (CULL_CELL / 2 + slack) * torch.tensor(
+                [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=f64
+            )  # [G, 4, 2]
+            a = edges[:, 0:2]
+            e = edges[:, 2:4] - a
+            rel = cell_corners[:, :, None, :] - a  # [G, 4, S, 2]
+            outer = rel[..., 0] * e[:, 1] - rel[..., 1] * e[:, 0]  # > 0: corner on the outer side of the edge's line
+            ray_flags = (outer.amax(1) > -slack) & (edge_dist <= self.range_max + half_diag)
+            # distance from the cell centre to each box as a region (0 inside): the box holding the nearest
+            # surface within the cap, and any box the footprint can touch, are within reach of the whole cell.
+            box_dist = _point_box_region_distance(centres[:, None, 0], centres[:, None, 1], box_rows[None])
+            near_reach = max(self.clearance_cap, self.footprint_radius) + half_diag
+            near_box_flags = box_dist <= near_reach
+        else:  # pragma: no cover - every stage has walls
+            ray_flags = torch.zeros(centres.shape[0], 0, dtype=torch.bool)
+            near_box_flags = torch.zeros(centres.shape[0], 0, dtype=torch.bool)
+        # one extra empty cell for every point outside the grid.
+        ray_flags = torch.cat([ray_flags, torch.zeros(1, ray_flags.shape[1], dtype=torch.bool)])
+        near_box_flags = torch.cat([near_box_flags, torch.zeros(1, near_box_flags.shape[1], dtype=torch.bool)])
+        self._ray_candidates = _pad_lists(ray_flags, self.num_edges).to(dev)  # [G + 1, Ke] into edges (+ pad)
+        self._near_candidates = _pad_lists(near_box_flags, self.num_boxes).to(dev)  # [G + 1, Kb] into boxes (+ pad)
+
+        pad_edge = torch.tensor([[_FAR, _FAR, _FAR, _FAR]], dtype=f64)  # A x B = 0: never a front face
+        pad_box = torch.tensor([[_FAR, _FAR, 1.0, 0.0, 0.0, 0.0]], dtype=f64)
+        self._edges = torch.cat([edges, pad_edge]).to(dev)
+        self._boxes = torch.cat([box_rows, pad_box]).to(dev)
+        self._cylinders = cyl.to(dev)
+        self._footprint = footprint.to(dev)
+        # beam directions in the robot frame as the right-hand side of the cross products: [2, B] (-sin, cos)
+        # so that [ax, ay] @ it = d x a; and (cos, sin) for the dot products of the cylinder test.
+        ang = self.beam_angles
+        self._cross_rhs = torch.stack([-torch.sin(ang), torch.cos(ang)]).to(ray_dtype)
+        self._dot_rhs = torch.stack([torch.cos(ang), torch.sin(ang)]).to(ray_dtype)
+        self._poses = torch.zeros(self.num_robots, 3, dtype=f64, device=dev)
+        sx, sy, syaw = stage.start_pose
+        self._poses[:] = torch.tensor([sx, sy, math.atan2(math.sin(syaw), math.cos(syaw))], dtype=f64, device=dev)
+
+    # ------------------------------------------------------------------ NavSimulator API
+    def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
+        """Teleport robots ``ids`` to ``poses`` (yaw wrapped to (-pi, pi]); the free walls are static here, so
+        there is nothing else to restore."""
+        ids = torch.as_tensor(ids, device=self.device)
+        if ids.dtype == torch.bool:
+            if ids.shape != (self.num_robots,):
+                raise ValueError(f"ids: a bool mask must have shape ({self.num_robots},), got {tuple(ids.shape)}")
+            ids = ids.nonzero().squeeze(-1)
+        ids = ids.to(torch.long).reshape(-1)
+        poses = torch.as_tensor(poses, device=self.device).to(torch.float64)
+        if poses.shape != (ids.numel(), 3):
+            raise ValueError(f"poses: expected shape ({ids.numel()}, 3) for {ids.numel()} ids, got {tuple(poses.shape)}")
+        yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
+        self._poses[ids] = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
+
+    def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
+        """Exact unicycle motion of every robot (no collision response: the env ends episodes on contact)."""
+        linear = torch.as_tensor(linear, device=self.device).to(torch.float64).reshape(-1)
+        angular = torch.as_tensor(angular, device=self.device).to(torch.float64).reshape(-1)
+        if linear.shape != (self.num_robots,) or angular.shape != (self.num_robots,):
+            raise ValueError(
+                f"linear/angular: expected shape ({self.num_robots},), got {tuple(linear.shape)} / {tuple(angular.shape)}"
+            )
+        self._poses = unicycle_step(self._poses, linear, angular, float(duration))
+
+    def poses(self) -> torch.Tensor:
+        return self._poses.clone()
+
+    def scan(self) -> torch.Tensor:
+        n = self.num_robots
+        beams = self._cross_rhs.shape[1]
+        per_robot = max(self._ray_candidates.shape[1] + self.num_cylinders, 1) * beams
+        chunk = max(1, self.chunk_elements // per_robot)
+        if chunk >= n:
+            return self._scan_rows(self._poses)
+        return torch.cat([self._scan_rows(self._poses[i : i + chunk]) for i in range(0, n, chunk)])
+
+    def clearance(self) -> torch.Tensor:
+        ox, oy, _, _ = self._lidar_origins(self._poses)
+        boxes = self._boxes[self._near_candidates[self._cells(ox, oy)]]  # [N, Kb, 6]
+        dist = _point_box_surface_distance(ox[:, None], oy[:, None], boxes).amin(1)
+        if self.num_cylinders:
+            cyl = self._cylinders
+            to_centre = torch.hypot(ox[:, None] - cyl[:, 0], oy[:, None] - cyl[:, 1])
+            dist = torch.minimum(dist, (to_centre - cyl[:, 2]).abs().amin(1))
+        return dist.clamp(max=self.clearance_cap)
+
+    def in_contact(self) -> torch.Tensor:
+        x, y, yaw = self._poses.unbind(-1)
+        ox, oy, _, _ = self._lidar_origins(self._poses)
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        fp = self._footprint  # [P, 4]: centre x, centre y, half x, half y (base frame)
+        contact = torch.zeros(self.num_robots, dtype=torch.bool, device=self.device)
+        if self.num_boxes:
+            boxes = self._boxes[self._near_candidates[self._cells(ox, oy)]]  # [N, Kb, 6]
+            bcx, bcy, bc, bs, bhx, bhy = (v[:, :, None] for v in boxes.unbind(-1))  # [N, Kb, 1]
+            # box centre and axes in the robot frame
+            dx, dy = bcx - x[:, None, None], bcy - y[:, None, None]
+            cr, sr = c[:, None, None], s[:, None, None]
+            qx = cr * dx + sr * dy - fp[:, 0]  # [N, Kb, P]: box centre relative to the part's centre
+            qy = -sr * dx + cr * dy - fp[:, 1]
+            ca = cr * bc + sr * bs  # cos / sin of the box's yaw relative to the robot
+            sa = cr * bs - sr * bc
+            aca, asa = ca.abs(), sa.abs()
+            hx, hy = fp[:, 2], fp[:, 3]
+            # separating-axis test of two rectangles (Gottschalk et al. 1996, OBBTree), touching counts.
+            sep = (qx.abs() > hx + bhx * aca + bhy * asa) | (qy.abs() > hy + bhx * asa + bhy * aca)
+            sep |= (qx * ca + qy * sa).abs() > hx * aca + hy * asa + bhx
+            sep |= (-qx * sa + qy * ca).abs() > hx * asa + hy * aca + bhy
+            contact |= (~sep).any(2).any(1)
+        if self.num_cylinders:
+            cyl = self._cylinders
+            dx, dy = cyl[:, 0] - x[:, None], cyl[:, 1] - y[:, None]  # [N, C]
+            lx = (c[:, None] * dx + s[:, None] * dy)[..., None] - fp[:, 0]  # [N, C, P]
+            ly = (-s[:, None] * dx + c[:, None] * dy)[..., None] - fp[:, 1]
+            gap = torch.hypot((lx.abs() - fp[:, 2]).clamp_min(0.0), (ly.abs() - fp[:, 3]).clamp_min(0.0))
+            contact |= (gap <= cyl[:, 2, None]).any(2).any(1)
+        return contact
+
+    # ------------------------------------------------------------------ internals
+    def _lidar_origins(self, poses: torch.Tensor):
+        x, y, yaw = poses.unbind(-1)
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        lx, ly = self.lidar_offset
+        return x + c * lx - s * ly, y + s * lx + c * ly, c, s
+
+    def _cells(self, ox: torch.Tensor, oy: torch.Tensor) -> torch.Tensor:
+        """Culling-grid cell of each point; points outside the grid map to the extra empty cell."""
+        gx, gy = self._grid_shape
+        fx = torch.floor((ox - self._grid_origin[0]) / CULL_CELL)
+        fy = torch.floor((oy - self._grid_origin[1]) / CULL_CELL)
+        inside = (fx >= 0) & (fx < gx) & (fy >= 0) & (fy < gy)  # also False for NaN
+        cell = fx.clamp(0, gx - 1).to(torch.long) * gy + fy.clamp(0, gy - 1).to(torch.long)
+        return torch.where(inside, cell, torch.full_like(cell, gx * gy))
+
+    def _scan_rows(self, poses: torch.Tensor) -> torch.Tensor:
+        """Ranges ``[n, B]`` for the robots at ``poses`` ``[n, 3]``."""
+        dt = self.ray_dtype
+        ox, oy, c, s = self._lidar_origins(poses)
+        cand = self._edges[self._ray_candidates[self._cells(ox, oy)]]  # [n, K, 4] float64
+        # endpoints relative to the LIDAR origin, rotated into the robot frame, still in float64.
+        ax, ay = cand[..., 0] - ox[:, None], cand[..., 1] - oy[:, None]
+        bx, by = cand[..., 2] - ox[:, None], cand[..., 3] - oy[:, None]
+        cr, sr = c[:, None], s[:, None]
+        ax, ay = cr * ax + sr * ay, -sr * ax + cr * ay
+        bx, by = cr * bx + sr * by, -sr * bx + cr * by
+        a_cross_b = ax * by - ay * bx  # < 0: the origin is on the outer side, the edge is a front face
+        # 1 / range = (d x A - d x B) * weight; weight 0 removes back faces and the padding rows.
+        weight = torch.where(a_cross_b < 0, -1.0 / a_cross_b.clamp(max=-1e-300), torch.zeros_like(a_cross_b))
+        a = torch.stack([ax, ay], dim=-1).to(dt)
+        minus_b = torch.stack([-bx, -by], dim=-1).to(dt)
+        d_cross_a = a @ self._cross_rhs  # [n, K, B]
+        b_cross_d = minus_b @ self._cross_rhs  # = -(d x B)
+        inv_range = (d_cross_a + b_cross_d).mul_(weight.to(dt)[..., None])
+        hit = (torch.minimum(d_cross_a, b_cross_d) >= 0) & (inv_range <= 1.0 / self.range_min)
+        best = torch.where(hit, inv_range, torch.zeros((), dtype=dt, device=inv_range.device)).amax(1)  # [n, B]
+        ranges = best.reciprocal()  # no hit: 1 / 0 = inf
+        if self.num_cylinders:
+            cyl = self._cylinders
+            cx, cy = cyl[:, 0] - ox[:, None], cyl[:, 1] - oy[:, None]  # [n, C] float64
+            centre = torch.stack([cr * cx + sr * cy, -sr * cx + cr * cy], dim=-1).to(dt)  # robot frame
+            along = centre @ self._dot_rhs  # [n, C, B]: d . c
+            offset = centre @ self._cross_rhs  # d x c: perpendicular offset of the centre from the beam
+            radius = cyl[:, 2].to(dt)[None, :, None]
+            disc = (radius - offset.abs()) * (radius + offset.abs())
+            entry = along - disc.clamp_min(0).sqrt()
+            valid = (disc >= 0) & (entry >= self.range_min)
+            ranges = torch.minimum(ranges, torch.where(valid, entry, torch.full_like(entry, math.inf)).amin(1))
+        return ranges.clamp(max=self.range_max)
+
+
+def _point_box_region_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
+    """Distance from points to boxes as filled regions (0 inside), broadcast like :func:`_point_box_surface_distance`."""
+    cx, cy, c, s, hx, hy = boxes.unbind(-1)
+    dx, dy = px - cx, py - cy
+    qx = ((c * dx + s * dy).abs() - hx).clamp_min(0.0)
+    qy = ((-s * dx + c * dy).abs() - hy).clamp_min(0.0)
+    return torch.hypot(qx, qy)

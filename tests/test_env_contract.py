@@ -1,0 +1,246 @@
+"""Contract tests of the batched navigation env, on every backend (Gymnasium's checker and TorchRL's spec check
+are the models): specs, seeding, reset masks, terminated vs truncated, rewards, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+import tb3nav.envs  # noqa: F401  (registers the Gymnasium ids)
+from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
+from tb3nav.envs.stages import known_stages
+
+BACKENDS = ["pybullet", "tensor"]
+
+
+def make(backend="pybullet", **kw):
+    kw.setdefault("num_robots", 3)
+    kw.setdefault("seed", 0)
+    return TurtleBot3NavEnv(backend=backend, **kw)
+
+
+def random_actions(n, steps, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(steps, n, 2, generator=g)
+    return torch.stack([u[..., 0], 2 * u[..., 1] - 1], dim=-1)
+
+
+@pytest.mark.parametrize("stage", known_stages())
+@pytest.mark.parametrize("beams", [10, 360])
+@pytest.mark.parametrize("backend,motion", [("pybullet", "kinematic"), ("pybullet", "dynamic"), ("tensor", "kinematic")])
+def test_check_env_specs(stage, beams, backend, motion):
+    env = make(backend, stage=stage, beams=beams, motion=motion, num_robots=2)
+    check_env_specs(env, seed=1)
+    td = env.rollout(5, break_when_any_done=False)
+    assert td["next", "observation"].shape == (2, 5, beams + 4)
+    assert td["next", "reward"].shape == (2, 5, 1)
+    assert td["next", "lidar"].shape == (2, 5, beams)
+    obs = td["next", "observation"]
+    spec = env.observation_spec["observation"]
+    assert bool(((obs >= spec.space.low) & (obs <= spec.space.high)).all())
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_same_seed_same_rollout_and_different_seed_differs(backend):
+    def run(seed):
+        env = make(backend, stage="4", num_robots=4, seed=seed, max_steps=20)
+        td = env.reset()
+        outs = []
+        for action in random_actions(4, 60):
+            stepped, td = env.step_and_maybe_reset(td.set("action", action))
+            outs.append(stepped["next"].select("observation", "reward", "done").clone())
+        goals = env.goals
+        env.close()
+        return torch.stack(outs), goals
+
+    a, ga = run(7)
+    b, gb = run(7)
+    c, gc = run(8)
+    assert (a == b).all()
+    assert torch.equal(ga, gb)
+    assert not torch.equal(a["observation"], c["observation"])  # noise and goals depend on the seed
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_partial_reset_leaves_other_robots_untouched(backend):
+    env = make(backend, stage="1", num_robots=4, lidar_noise=False)
+    td = env.reset()
+    action = torch.tensor([[1.0, 0.3]] * 4)
+    for _ in range(5):
+        td = env.step(td.set("action", action))["next"]
+    poses, goals, steps = env.poses(), env.goals, env.step_counts
+    mask = torch.tensor([[False], [True], [False], [False]])
+    out = env.reset(td.clone().set("_reset", mask))
+    keep = torch.tensor([0, 2, 3])
+    assert torch.equal(env.poses()[keep], poses[keep])
+    assert torch.equal(env.goals[keep], goals[keep])
+    assert torch.equal(env.step_counts[keep], steps[keep])
+    assert torch.equal(out["observation"][keep], td["observation"][keep])
+    assert env.step_counts[1] == 0
+    assert torch.allclose(env.poses()[1], torch.tensor(env.stage.start_pose, dtype=torch.float64))
+    assert not torch.equal(env.goals[1], goals[1])
+    assert (out["prev_action"][1] == 0).all()
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("timeout", ["truncate", "terminate"])
+def test_timeout_is_truncated_unless_asked(backend, timeout):
+    env = make(backend, stage="1", num_robots=2, max_steps=4, timeout=timeout)
+    td = env.reset()
+    env.set_goals(torch.arange(2), torch.tensor([[1.9, 1.9], [-1.9, 1.9]]))
+    still = torch.zeros(2, 2)  # standing still never reaches the goal nor hits a wall
+    for step in range(4):
+        nxt = env.step(td.set("action", still))["next"]
+        td = nxt
+        if step < 3:
+            assert not nxt["done"].any()
+    assert nxt["timeout"].all() and nxt["done"].all()
+    assert torch.equal(nxt["reward"], torch.full((2, 1), -10.0))
+    if timeout == "truncate":
+        assert nxt["truncated"].all() and not nxt["terminated"].any()
+    else:
+        assert nxt["terminated"].all() and not nxt["truncated"].any()
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_driving_into_a_wall_is_a_collision(backend):
+    # Stage 1 starts at (0, 0) facing +x; the wall's inner face is at x = 2.35. Full speed: 0.033 m per step.
+    env = make(backend, stage="1", num_robots=1, lidar_noise=False, max_steps=300)
+    td = env.reset()
+    env.set_goals(torch.arange(1), torch.tensor([[-1.9, -1.9]]))
+    for _ in range(200):
+        nxt = env.step(td.set("action", torch.tensor([[1.0, 0.0]])))["next"]
+        td = nxt
+        if nxt["done"].any():
+            break
+    assert nxt["collision"].all() and nxt["terminated"].all() and not nxt["truncated"].any()
+    assert nxt["reward"].item() == -10.0
+    # The LIDAR origin is 0.032 m behind base_footprint: collision fires once it is within 0.2 m of the face.
+    x = env.poses()[0, 0].item()
+    threshold = 2.35 - 0.2 + 0.032
+    assert threshold < x <= threshold + 0.22 * 0.15 + 1e-9
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_goal_under_the_robot_is_a_success(backend):
+    env = make(backend, stage="1", num_robots=2)
+    td = env.reset()
+    env.set_goals(torch.arange(2), torch.tensor([[0.1, 0.0], [1.5, 1.5]]))
+    nxt = env.step(td.set("action", torch.zeros(2, 2)))["next"]
+    assert nxt["success"][0].item() and nxt["terminated"][0].item() and nxt["reward"][0].item() == 100.0
+    assert not nxt["done"][1].item() and nxt["reward"][1].item() == 0.0
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_straight_drive_moves_v_times_control_period(backend):
+    env = make(backend, stage="1", num_robots=1, lidar_noise=False)
+    td = env.reset()
+    env.set_goals(torch.arange(1), torch.tensor([[-1.9, 1.9]]))
+    env.step(td.set("action", torch.tensor([[0.5, 0.0]])))
+    assert env.poses()[0, 0].item() == pytest.approx(0.5 * 0.22 * 0.15, abs=1e-9)
+    env.close()
+
+
+def test_observation_layout_and_normalisation():
+    env = make("pybullet", stage="1", num_robots=1, lidar_noise=False, beams=10)
+    td = env.reset()
+    env.set_goals(torch.arange(1), torch.tensor([[0.0, 1.0]]))  # 1 m to the left of the start (facing +x)
+    nxt = env.step(td.set("action", torch.tensor([[0.0, 0.5]])))["next"]
+    dist, angle = nxt["goal"][0].tolist()
+    yaw = 0.5 * 2.84 * 0.15
+    assert dist == pytest.approx(1.0 / env.stage.diagonal, abs=1e-6)
+    assert angle == pytest.approx((math.pi / 2 - yaw) / math.pi, abs=1e-6)
+    assert nxt["prev_action"][0].tolist() == pytest.approx([0.0, 0.5])
+    assert torch.equal(nxt["observation"], torch.cat([nxt["lidar"], nxt["goal"], nxt["prev_action"]], -1))
+    # Facing nearly +x in a 4.7 m square from its centre: the first beam sees the wall ~2.35 m + 0.032 m away.
+    assert nxt["lidar"][0, 0].item() * 3.5 == pytest.approx(2.35 + 0.032, abs=0.01)
+    tanh = make("pybullet", stage="1", num_robots=1, lidar_noise=False, normalization="tanh")
+    t = tanh.reset()
+    assert t["goal"][0, 0].item() == pytest.approx(math.tanh(torch.linalg.vector_norm(tanh.goals[0]).item()), abs=1e-6)
+    env.close()
+    tanh.close()
+
+
+def test_lidar_noise_is_gaussian_with_the_configured_sigma():
+    env = make("pybullet", stage="1", num_robots=8, beams=360, lidar_noise_std=0.01)
+    clean = make("pybullet", stage="1", num_robots=8, beams=360, lidar_noise=False)
+    diffs = []
+    for _ in range(3):
+        diffs.append((env.reset()["lidar"] - clean.reset()["lidar"]) * 3.5)
+    d = torch.cat(diffs).flatten()
+    assert abs(d.mean().item()) < 1e-3
+    assert d.std().item() == pytest.approx(0.01, rel=0.1)
+    env.close()
+    clean.close()
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match=r"env.stage.*1, 2, 3, 4, 5, 6"):
+        TurtleBot3NavEnv(stage="7")
+    with pytest.raises(ValueError, match=r"env.beams.*10, 360"):
+        TurtleBot3NavEnv(beams=24)
+    with pytest.raises(ValueError, match=r"env.motion"):
+        TurtleBot3NavEnv(motion="teleport")
+    with pytest.raises(ValueError, match=r"env.backend"):
+        TurtleBot3NavEnv(backend="gazebo")
+    with pytest.raises(ValueError, match=r"unknown option"):
+        TurtleBot3NavEnv(stages="1")
+    env = make("pybullet", num_robots=2)
+    td = env.reset()
+    with pytest.raises(ValueError, match=r"action: NaN"):
+        env.step(td.clone().set("action", torch.tensor([[float("nan"), 0.0], [0.0, 0.0]])))
+    with pytest.raises(ValueError, match=r"action: expected shape"):
+        env._step(td.clone().set("action", torch.zeros(2, 3)))
+    # Out-of-range actions are clipped to the spec.
+    nxt = env.step(td.clone().set("action", torch.tensor([[5.0, -7.0], [-1.0, 0.0]])))["next"]
+    assert nxt["prev_action"].tolist() == [[1.0, -1.0], [0.0, 0.0]]
+    env.close()
+
+
+def test_config_dataclass_accepts_mappings():
+    env = TurtleBot3NavEnv({"stage": "stage2", "num_robots": 1, "beams": 10}, seed=0)
+    assert env.stage.key == "2" and isinstance(env.config, NavEnvConfig)
+    env.close()
+
+
+def test_render_draws_the_stage():
+    env = make("pybullet", stage="2", num_robots=1)
+    env.reset()
+    img = env.render()
+    assert img.shape == (480, 480, 3) and img.dtype == np.uint8
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 4  # walls, obstacles, robot, goal, rays
+    env.close()
+
+
+def test_gymnasium_registration_passes_the_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("tb3nav/Stage1-v0", beams=10)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=3)
+    assert obs["observation"].shape == (14,)
+    obs2, _ = env.reset(seed=3)
+    assert np.array_equal(obs["observation"], obs2["observation"])
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert set(info) == {"success", "collision", "timeout"}
+    env.close()
+
+
+def test_torchrl_gymenv_wraps_the_registration():
+    from torchrl.envs import GymEnv
+
+    env = GymEnv("tb3nav/Stage2-v0", beams=10)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert td["next", "observation"].shape[-1] == 14
+    env.close()

@@ -45,6 +45,11 @@ class TB3NavGymEnv(gym.Env):
     def __init__(self, render_mode: str | None = None, **config: Any):
         if config.pop("num_robots", 1) != 1:
             raise ValueError("num_robots: the Gymnasium env is single-robot; use TurtleBot3NavEnv for N robots")
+        # TorchRL's GymEnv passes frameskip=1 to every env it makes (meant for Atari); skipping frames would change
+        # the task's 0.15 s control period, so only 1 is accepted.
+        frameskip = config.pop("frameskip", 1)
+        if frameskip != 1:
+            raise ValueError(f"frameskip: only 1 is supported (one step = 0.15 s), got {frameskip!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: {render_mode!r} is not one of None, 'rgb_array'")
         self.render_mode = render_mode

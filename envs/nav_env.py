@@ -361,7 +361,7 @@ class TurtleBot3NavEnv(EnvBase):
             self._goals[ids] = sample_goals(self.stage, k, self._rng, dtype=torch.float64)
             self._steps[ids] = 0
             self._prev_action[ids] = 0.0
-            self._ranges[ids] = self._observe_lidar(self._start_ranges[self.beam_indices].expand(k, -1))
+            self._ranges[ids] = self._observe_lidar(self._start_ranges.expand(k, -1))
             start = self._start_pose.expand(k, 3)
             polar = self._goal_polar(start, self._goals[ids])
             lidar, goal, prev = self._normalise(self._ranges[ids], polar, self._prev_action[ids])

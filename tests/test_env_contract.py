@@ -42,7 +42,8 @@ def test_check_env_specs(stage, beams, backend, motion):
     assert td["next", "lidar"].shape == (2, 5, beams)
     obs = td["next", "observation"]
     spec = env.observation_spec["observation"]
-    assert bool(((obs >= spec.space.low) & (obs <= spec.space.high)).all())
+    low, high = spec.space.low[:, None], spec.space.high[:, None]  # [N, 1, D] against [N, T, D]
+    assert bool(((obs >= low) & (obs <= high)).all())
     env.close()
 
 
@@ -162,8 +163,9 @@ def test_observation_layout_and_normalisation():
     assert angle == pytest.approx((math.pi / 2 - yaw) / math.pi, abs=1e-6)
     assert nxt["prev_action"][0].tolist() == pytest.approx([0.0, 0.5])
     assert torch.equal(nxt["observation"], torch.cat([nxt["lidar"], nxt["goal"], nxt["prev_action"]], -1))
-    # Facing nearly +x in a 4.7 m square from its centre: the first beam sees the wall ~2.35 m + 0.032 m away.
-    assert nxt["lidar"][0, 0].item() * 3.5 == pytest.approx(2.35 + 0.032, abs=0.01)
+    # Beam 0 points along the heading from the LIDAR origin 0.032 m behind the centre; the wall face is x = 2.35.
+    expected = (2.35 + 0.032 * math.cos(yaw)) / math.cos(yaw)
+    assert nxt["lidar"][0, 0].item() * 3.5 == pytest.approx(expected, abs=2e-3)
     tanh = make("pybullet", stage="1", num_robots=1, lidar_noise=False, normalization="tanh")
     t = tanh.reset()
     assert t["goal"][0, 0].item() == pytest.approx(math.tanh(torch.linalg.vector_norm(tanh.goals[0]).item()), abs=1e-6)

@@ -217,10 +217,13 @@ class TurtleBot3NavEnv(EnvBase):
         self._steps = torch.zeros(n, dtype=torch.long, device=dev)
         self._prev_action = torch.zeros(n, 2, dtype=torch.float32, device=dev)
         self._ranges = torch.zeros(n, cfg.beams, dtype=torch.float32, device=dev)
-        self._last_obs: TensorDict | None = None
+        self._cache: dict[str, TensorDict] = {}  # "last_obs": the latest observation of every robot
         self._next_wall_time = 0.0
         self._action_low = torch.tensor([0.0, -1.0], device=dev)
         self._action_high = torch.tensor([1.0, 1.0], device=dev)
+        self._goal_scale = torch.tensor([1.0 / self.stage.diagonal, 1.0 / math.pi], device=dev)
+        self._goal_low = torch.tensor([0.0, -1.0], device=dev)
+        self._goal_high = torch.tensor([1.0, 1.0], device=dev)
         self._velocity_scale = torch.tensor(
             [cfg.max_linear_velocity, cfg.max_angular_velocity], dtype=torch.float64, device=dev
         )
@@ -293,34 +296,36 @@ class TurtleBot3NavEnv(EnvBase):
         """Noisy observed ranges from noise-free ones: Gaussian noise on hits only (a miss reads range_max, as the
         study replaced Gazebo's inf by 3.5), then clipped to the sensor's range."""
         cfg, r = self.config, self.robot
-        ranges = clean.to(torch.float32)
+        ranges = clean if clean.dtype == torch.float32 else clean.to(torch.float32)
         if cfg.lidar_noise and cfg.lidar_noise_std > 0:
-            noise = torch.randn(ranges.shape, generator=self._rng, device=self.device) * cfg.lidar_noise_std
-            hit = ranges < r.lidar_range_max
-            ranges = torch.where(hit, (ranges + noise).clamp(r.lidar_range_min, r.lidar_range_max), ranges)
+            noise = torch.randn(ranges.shape, generator=self._rng, device=self.device)
+            noise.mul_(cfg.lidar_noise_std).masked_fill_(ranges >= r.lidar_range_max, 0.0)
+            ranges = (ranges + noise).clamp_(r.lidar_range_min, r.lidar_range_max)
         return ranges
 
     def _goal_polar(self, poses: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        """(distance, bearing) of the goal from the robot's base_footprint, bearing wrapped to (−π, π]."""
+        """(distance, bearing) of the goal from the robot's base_footprint, bearing wrapped to [−π, π); float64."""
         d = goals - poses[:, :2]
         dist = torch.linalg.vector_norm(d, dim=-1)
-        ang = torch.atan2(d[:, 1], d[:, 0]) - poses[:, 2]
-        ang = torch.atan2(torch.sin(ang), torch.cos(ang))
-        return torch.stack([dist, ang], dim=-1)
+        bearing = torch.atan2(d[:, 1], d[:, 0]) - poses[:, 2]
+        bearing = torch.remainder(bearing + math.pi, 2 * math.pi) - math.pi
+        return torch.stack([dist, bearing], dim=-1)
 
     def _normalise(self, ranges: torch.Tensor, polar: torch.Tensor, prev: torch.Tensor):
+        polar = polar.to(torch.float32)
         if self.config.normalization == "scaled":
-            lidar = ranges / self.robot.lidar_range_max
-            goal = torch.stack([(polar[:, 0] / self.stage.diagonal).clamp(0, 1), polar[:, 1] / math.pi], -1)
+            lidar = ranges * (1.0 / self.robot.lidar_range_max)
+            goal = (polar * self._goal_scale).clamp_(self._goal_low, self._goal_high)
             prev_obs = prev
         else:  # the study's ``F.tanh(T.tensor(state))`` over raw ranges, distance, angle and the action
             lidar = torch.tanh(ranges)
             goal = torch.tanh(polar)
             prev_obs = torch.tanh(prev)
-        return lidar.to(torch.float32), goal.to(torch.float32), prev_obs.to(torch.float32)
+        return lidar, goal, prev_obs
 
     def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor]) -> TensorDict:
-        return TensorDict(
+        # _new_unsafe: every entry is built here with the right batch size and device, so skip the checks.
+        return TensorDict._new_unsafe(
             {
                 "observation": torch.cat([lidar, goal, prev], dim=-1),
                 "lidar": lidar,
@@ -338,11 +343,15 @@ class TurtleBot3NavEnv(EnvBase):
             raise ValueError("action: missing from the input tensordict (expected key 'action' of shape [N, 2])")
         if tuple(action.shape) != (n, 2):
             raise ValueError(f"action: expected shape ({n}, 2) = (num_robots, [linear, angular]), got {tuple(action.shape)}")
-        action = action.to(device=self.device, dtype=torch.float32)
-        finite = torch.isfinite(action).all(-1)
-        if not bool(finite.all()):
-            bad = (~finite).nonzero().flatten().tolist()
-            raise ValueError(f"action: NaN or infinite values for robots {bad}; actions must be finite")
+        # Detached: a policy run outside no_grad must not drag autograd into the simulator.
+        action = action.detach().to(device=self.device, dtype=torch.float32)
+        # One reduction on the hot path: the sum is finite iff every entry is, barring an overflow of huge finite
+        # values, which the exact per-robot check below then clears.
+        if not math.isfinite(float(action.sum())):
+            finite = torch.isfinite(action).all(-1)
+            if not bool(finite.all()):
+                bad = (~finite).nonzero().flatten().tolist()
+                raise ValueError(f"action: NaN or infinite values for robots {bad}; actions must be finite")
         return torch.maximum(torch.minimum(action, self._action_high), self._action_low)
 
     # ----------------------------------------------------------------------------------------------- EnvBase API
@@ -351,7 +360,8 @@ class TurtleBot3NavEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(n)
-        if mask is None or self._last_obs is None:
+        last_obs = self._cache.get("last_obs")
+        if mask is None or last_obs is None:
             ids = torch.arange(n, device=self.device)
         else:
             ids = mask.nonzero().flatten()
@@ -366,12 +376,12 @@ class TurtleBot3NavEnv(EnvBase):
             polar = self._goal_polar(start, self._goals[ids])
             lidar, goal, prev = self._normalise(self._ranges[ids], polar, self._prev_action[ids])
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        if self._last_obs is None or k == n:
+        if last_obs is None or k == n:
             if k != n:  # pragma: no cover - first reset always covers all robots
                 raise RuntimeError("first reset must reset every robot")
             out = self._pack(lidar, goal, prev, {key: false.clone() for key in INFO_KEYS})
         else:
-            out = self._last_obs.clone()
+            out = last_obs.clone()
             if k:
                 out["lidar"][ids] = lidar
                 out["goal"][ids] = goal
@@ -382,7 +392,7 @@ class TurtleBot3NavEnv(EnvBase):
         out.set("done", false.clone())
         out.set("terminated", false.clone())
         out.set("truncated", false.clone())
-        self._last_obs = out.exclude("done", "terminated", "truncated")
+        self._cache["last_obs"] = out.exclude("done", "terminated", "truncated")
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -392,36 +402,41 @@ class TurtleBot3NavEnv(EnvBase):
         if cfg.real_time:
             self._pace()
         self.sim.advance(velocity[:, 0], velocity[:, 1], task.control_period)
-        self._steps += 1
-        self._prev_action = action
+        # In-place updates: EnvBase.__setattr__ goes through nn.Module's and costs ~15 us a call on this hot path.
+        self._steps.add_(1)
+        self._prev_action.copy_(action)
         poses = self.sim.poses().to(self.device)
-        self._ranges = self._observe_lidar(self.sim.scan().to(self.device))
+        self._ranges.copy_(self._observe_lidar(self.sim.scan().to(self.device)))
         polar = self._goal_polar(poses, self._goals)
 
+        # Checks in the study's order: goal, then collision, then timeout (turtle_env/turtle.py).
         success = polar[:, 0] < task.goal_radius
         if cfg.collision_check == "clearance":
             hit = self.sim.clearance().to(self.device) < task.collision_distance
         else:
             hit = (self._ranges.min(dim=-1).values < task.collision_distance) | self.sim.in_contact().to(self.device)
         collision = hit & ~success
-        timeout = (self._steps >= self.max_steps) & ~success & ~collision
-        reward = torch.zeros_like(polar[:, 0], dtype=torch.float32)
-        reward = torch.where(timeout, torch.full_like(reward, task.reward_timeout), reward)
-        reward = torch.where(collision, torch.full_like(reward, task.reward_collision), reward)
-        reward = torch.where(success, torch.full_like(reward, task.reward_goal), reward)
-        timeout_terminal = cfg.timeout == "terminate"
-        terminated = success | collision | (timeout & timeout_terminal)
-        truncated = timeout & (not timeout_terminal)
+        timeout = (self._steps >= self.max_steps) & ~(success | hit)
+        reward = success * task.reward_goal + collision * task.reward_collision + timeout * task.reward_timeout
+        if cfg.timeout == "terminate":
+            terminated, truncated = success | collision | timeout, torch.zeros_like(timeout)
+        else:
+            terminated, truncated = success | collision, timeout
+        flags = torch.stack([success, collision, timeout, terminated, truncated, terminated | truncated], dim=-1)
 
         lidar, goal, prev = self._normalise(self._ranges, polar, action)
-        col = lambda t: t.unsqueeze(-1)  # noqa: E731
-        out = self._pack(lidar, goal, prev, {"success": col(success), "collision": col(collision), "timeout": col(timeout)})
-        self._last_obs = out
-        out = out.clone(recurse=False)
-        out.set("reward", reward.unsqueeze(-1))
-        out.set("terminated", col(terminated))
-        out.set("truncated", col(truncated))
-        out.set("done", col(terminated | truncated))
+        out = self._pack(
+            lidar,
+            goal,
+            prev,
+            {"success": flags[:, 0:1], "collision": flags[:, 1:2], "timeout": flags[:, 2:3]},
+        )
+        self._cache["last_obs"] = out
+        out = out.copy()
+        out._set_str("reward", reward.to(torch.float32).unsqueeze(-1), validated=True, inplace=False)
+        out._set_str("terminated", flags[:, 3:4], validated=True, inplace=False)
+        out._set_str("truncated", flags[:, 4:5], validated=True, inplace=False)
+        out._set_str("done", flags[:, 5:6], validated=True, inplace=False)
         return out
 
     def _pace(self) -> None:

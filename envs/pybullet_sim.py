@@ -10,16 +10,22 @@ Built for speed along the lines measured on this project's 2-core machines (shar
 - **LIDAR** through ``rayTestBatch`` in calls of at most 16,383 rays (16,384 silently returns nothing), split by
   whole robots, with C-contiguous float64 arrays, ``gc`` disabled around the call and ``np.fromiter`` for the hit
   fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
-  shape (at most 0.111 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
+  shape (at most 0.110 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
   the filter only spares the narrow phase.
-- ``kinematic`` motion integrates :func:`~tb3nav.envs.simulator.unicycle_step` exactly and does **not** move the
-  robot bodies every step: :meth:`clearance` is analytic (below) and :meth:`in_contact` first rules out every robot
-  whose LIDAR axis is farther from all obstacles than the robot's planar footprint radius (0.111 m); only the
-  remaining ones get their body teleported and a PyBullet closest-points query. Exact, and almost free in open
-  space.
+- ``kinematic`` motion integrates :func:`~tb3nav.envs.simulator.unicycle_step` exactly and does **not** move robot
+  bodies every step (it does not even load them until :meth:`in_contact` is first called): :meth:`clearance` is
+  analytic (below), and :meth:`in_contact` first rules out every robot whose LIDAR axis is farther from all obstacles
+  than the robot's planar footprint radius (0.110 m); only the remaining ones get their body teleported and a
+  PyBullet closest-points query (contact = distance <= 1 mm). Exact, and free in open space. Nothing is stepped, so
+  stage 6's free walls stay put (the robot cannot push them in this mode).
 - ``dynamic`` motion drives the URDF's wheel velocity motors (``v, ω`` → wheel speeds through the wheel radius and
   separation) and steps the physics ``round(duration / physics_dt)`` times per control period (0.15 s = 9 sub-steps
-  at 1/60 s, which tracked the ideal unicycle as well as 1/240 s), with 10 solver iterations.
+  at 1/60 s, which tracked the ideal unicycle as well as 1/240 s), with 10 solver iterations. Once up to speed a
+  period covers v·0.15 within ~3 %; from rest the first period covers about 70 % of it (the motors need ~0.2 s
+  with 10 iterations; 50 iterations give ~88 % at twice the physics cost). Wheels grip with μ = 1, the caster is
+  frictionless, the free walls slide with μ = 0.3 so the 1 kg robot can push them.
+- Static bodies are in collision groups that never pair with each other (a mesh/floor pair every sub-step made the
+  physics 4x slower), and the floor is one ``GEOM_PLANE`` outside the rays' mask.
 
 :meth:`clearance` is computed in closed form in the stage frame from the stage's exact geometry (box edges, true
 circles; stage 6's free walls at their current PyBullet poses in ``dynamic`` mode). A PyBullet closest-point query per
@@ -45,6 +51,8 @@ import functools
 import gc
 import json
 import math
+import numbers
+import operator
 from importlib import resources
 
 import numpy as np
@@ -52,7 +60,7 @@ import pybullet as p
 import torch
 
 from tb3nav.envs.simulator import NavSimulator, unicycle_step
-from tb3nav.envs.stages import Box, Cylinder, Stage
+from tb3nav.envs.stages import Box, Stage
 
 __all__ = ["PyBulletSimulator", "MAX_RAYS_PER_CALL", "CYLINDER_SIDES"]
 
@@ -66,24 +74,43 @@ CYLINDER_SIDES = 64
 #: ``rayTestBatch`` wakes a worker thread per call (60–80 µs on 2 cores, performance.md): below this many rays in a
 #: call, ``ray_threads=0`` casts serially because the worker costs more than it saves.
 SERIAL_RAY_BATCH = 1024
-#: Solver iterations of the dynamic mode: 10 tracked the unicycle as well as the default 50 here (performance.md).
+#: Solver iterations of the dynamic mode, as in the wheel-motor design measured in performance.md. Once up to speed a
+#: period tracks v·0.15 within ~3 %; the from-rest lag (first period ~70 % of v·0.15) shrinks to ~88 % with 50
+#: iterations at about twice the physics cost (measured here, N=32).
 SOLVER_ITERATIONS = 10
 #: A closest-point distance at or below this counts as touching (Bullet's contact distances carry ~1e-4 m of
 #: numerical slack; its default collision margin is about 1 mm).
 CONTACT_TOLERANCE = 1e-3
 
 _MOTIONS = ("kinematic", "dynamic")
-# Collision groups: the world (meshes, free walls, ground) and the robots; rays test the world only.
-_WORLD_GROUP = 1
+_HIT_FRACTION = operator.itemgetter(2)  # (objectUniqueId, linkIndex, hitFraction, hitPosition, hitNormal)
+# Collision groups. Two bodies pair iff (group_a & mask_b) and (group_b & mask_a). Static bodies must not pair with
+# each other: with all-ones masks Bullet's broad phase paired the wall meshes with the floor and ran the mesh-vs-box
+# narrow phase every sub-step (measured: 4x slower physics). A ray is tested like a body of group 1 with the mask
+# given to rayTestBatch, so whatever the LIDAR sees keeps bit 1 in its mask; the meshes are group 1 themselves, which
+# would pair mesh with mesh, but the copies never overlap.
+_STATIC_GROUP = 1  # wall/obstacle meshes
 _ROBOT_GROUP = 2
-_ALL = 0xFFFF
+_FREE_WALL_GROUP = 4  # stage 6's movable walls
+_GROUND_GROUP = 8
+_RAY_GROUP = 1  # Bullet's default filter group of a ray query
+_MASKS = {
+    _STATIC_GROUP: _RAY_GROUP | _ROBOT_GROUP | _FREE_WALL_GROUP,
+    _GROUND_GROUP: _ROBOT_GROUP | _FREE_WALL_GROUP,
+    _FREE_WALL_GROUP: _RAY_GROUP | _STATIC_GROUP | _GROUND_GROUP | _ROBOT_GROUP | _FREE_WALL_GROUP,
+    _ROBOT_GROUP: _STATIC_GROUP | _GROUND_GROUP | _FREE_WALL_GROUP,
+}
+_RAY_MASK = _STATIC_GROUP | _FREE_WALL_GROUP  # what the LIDAR sees
 # Friction of the dynamic mode: rubber wheels on the floor grip (Bullet multiplies the two bodies' coefficients);
 # the caster is a free-rolling ball, modelled frictionless so it does not brake turns.
 _WHEEL_FRICTION = 1.0
 _GROUND_FRICTION = 1.0
 _CASTER_FRICTION = 0.0
-# Wheel motors: the Burger's Gazebo diff-drive plugin allows 20 N m (stages.json robot.drive.max_wheel_torque); with
-# it the velocity motor reaches its target within a sub-step and the grip limits the acceleration.
+# Stage 6's free walls slide on the floor (painted wood on a smooth floor, μ ≈ 0.3): the 1 kg Burger, about 60 % of
+# whose weight rests on the wheels, can push them (stages.json gives no friction for them).
+_FREE_WALL_FRICTION = 0.3
+# Wheel motors: the Burger's Gazebo diff-drive plugin allows 20 N m (stages.json robot.drive.max_wheel_torque), far
+# more than the 1 kg robot needs; what limits its acceleration here is the solver's iteration count (above).
 _WHEEL_TORQUE = 20.0
 
 
@@ -136,25 +163,29 @@ def _prism_triangles(outline: list[tuple[float, float]], z0: float, z1: float, f
     return verts, tris
 
 
-def _segments_of(boxes: list[tuple[float, float, float, float, float]]) -> np.ndarray:
-    """``[4 * len(boxes), 4]`` edges (x0, y0, x1, y1) of planar boxes given as (cx, cy, hx, hy, yaw)."""
-    out = []
-    for cx, cy, hx, hy, yaw in boxes:
-        c, s = math.cos(yaw), math.sin(yaw)
-        corners = [(cx + c * lx - s * ly, cy + s * lx + c * ly) for lx, ly in ((hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy))]
-        for i in range(4):
-            (x0, y0), (x1, y1) = corners[i], corners[(i + 1) % 4]
-            out.append((x0, y0, x1, y1))
-    return np.asarray(out, dtype=np.float64).reshape(-1, 4)
+def _segments_of(boxes: np.ndarray) -> np.ndarray:
+    """Edges (x0, y0, x1, y1) of planar boxes ``[..., K, 5]`` given as (cx, cy, hx, hy, yaw): ``[..., 4 K, 4]``."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    cx, cy, hx, hy, yaw = (boxes[..., i, None] for i in range(5))
+    c, s = np.cos(yaw), np.sin(yaw)
+    lx = hx * np.array([1.0, -1.0, -1.0, 1.0])  # corners counter-clockwise, as Box.corners()
+    ly = hy * np.array([1.0, 1.0, -1.0, -1.0])
+    x, y = cx + c * lx - s * ly, cy + s * lx + c * ly  # [..., K, 4]
+    seg = np.stack([x, y, np.roll(x, -1, axis=-1), np.roll(y, -1, axis=-1)], axis=-1)  # [..., K, 4, 4]
+    return seg.reshape(*boxes.shape[:-2], -1, 4)
 
 
 def _distance_to_segments(px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Planar distance from points ``[N]`` to segments ``[S, 4]`` (shared) or ``[N, S, 4]`` (per point): ``[N, S]``."""
-    x0, y0, x1, y1 = (seg[..., i] for i in range(4))
-    ex, ey = x1 - x0, y1 - y0
+    """Smallest planar distance from each point ``[N]`` to segments ``[S, 4]`` (shared) or ``[N, S, 4]`` (per point),
+    as ``[N]``."""
+    x0, y0 = seg[..., 0], seg[..., 1]
+    ex, ey = seg[..., 2] - x0, seg[..., 3] - y0
     dx, dy = px[:, None] - x0, py[:, None] - y0
-    t = np.clip((dx * ex + dy * ey) / (ex * ex + ey * ey), 0.0, 1.0)
-    return np.hypot(dx - t * ex, dy - t * ey)
+    t = (dx * ex + dy * ey) / (ex * ex + ey * ey)
+    np.clip(t, 0.0, 1.0, out=t)
+    dx -= t * ex
+    dy -= t * ey
+    return np.sqrt((dx * dx + dy * dy).min(axis=1))
 
 
 def _inside_boxes(px: np.ndarray, py: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -188,7 +219,7 @@ class PyBulletSimulator(NavSimulator):
         >>> sim = PyBulletSimulator(load_stage("2"), 4, beam_angles(10)[0], motion="dynamic")
         >>> sim.set_poses(torch.arange(4), torch.zeros(4, 3, dtype=torch.float64))
         >>> sim.advance(torch.full((4,), 0.22), torch.zeros(4), 0.15)
-        >>> sim.poses()[:, 0]  # about 0.033 m each
+        >>> sim.poses()[:, 0]  # about 0.023 m each: 70 % of v * 0.15, the motors start from rest
     """
 
     def __init__(
@@ -211,7 +242,7 @@ class PyBulletSimulator(NavSimulator):
             raise ValueError(f"env.ray_threads: must be an int >= 0 (0: all cores), got {ray_threads!r}")
         if torch.device(device).type != "cpu":
             raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
-        if not isinstance(num_robots, int) or isinstance(num_robots, bool) or num_robots < 1:
+        if not isinstance(num_robots, numbers.Integral) or isinstance(num_robots, bool) or num_robots < 1:
             raise ValueError(f"env.num_robots: must be an int >= 1, got {num_robots!r}")
         beam_angles = torch.as_tensor(beam_angles)
         if beam_angles.ndim != 1 or beam_angles.numel() == 0 or beam_angles.numel() > MAX_RAYS_PER_CALL:
@@ -219,7 +250,7 @@ class PyBulletSimulator(NavSimulator):
                 f"env.beams: beam_angles must be a 1-D tensor of 1..{MAX_RAYS_PER_CALL} angles, got shape "
                 f"{tuple(beam_angles.shape)}"
             )
-        super().__init__(stage, num_robots, beam_angles, device="cpu")
+        super().__init__(stage, int(num_robots), beam_angles, device="cpu")
         self.motion = motion
         self.physics_dt = float(physics_dt)
         self.ray_threads = ray_threads
@@ -245,7 +276,6 @@ class PyBulletSimulator(NavSimulator):
         self._poses[:, 2] = torch.atan2(torch.sin(self._poses[:, 2]), torch.cos(self._poses[:, 2]))
         self._body_synced = np.zeros(self.num_robots, dtype=bool)  # kinematic: robot body at the stored pose?
         self._clearance_cache: torch.Tensor | None = None
-        self._wall_segments_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.set_poses(torch.arange(self.num_robots), self._poses.clone())
 
     # ------------------------------------------------------------------ world
@@ -300,8 +330,13 @@ class PyBulletSimulator(NavSimulator):
             tris += t
             if c.z_range[0] <= self._scan_z <= c.z_range[1]:
                 circles.append((c.center[0], c.center[1], c.radius))
+        if self.motion == "kinematic":
+            # Nothing is ever stepped in kinematic mode: the free walls stay at rest and count as static here.
+            planar_boxes += [
+                (b.center[0], b.center[1], b.size[0] / 2, b.size[1] / 2, b.yaw) for b in self.stage.dynamic_boxes
+            ]
         self._static_boxes = np.asarray(planar_boxes, dtype=np.float64).reshape(-1, 5)
-        self._static_segments = _segments_of(planar_boxes)
+        self._static_segments = _segments_of(self._static_boxes)
         self._circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
 
         mesh_shape = p.createCollisionShape(
@@ -310,21 +345,19 @@ class PyBulletSimulator(NavSimulator):
         self._meshes = []
         for ox, oy in self._offsets:
             body = p.createMultiBody(0.0, mesh_shape, basePosition=(ox, oy, 0.0), physicsClientId=cid)
-            p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
+            p.setCollisionFilterGroupMask(body, -1, _STATIC_GROUP, _MASKS[_STATIC_GROUP], physicsClientId=cid)
             self._meshes.append(body)
 
-        # --- ground: only the dynamic mode needs a floor. One thin box per copy rather than a GEOM_PLANE, whose
-        # unbounded box would enter every ray's broad phase; this one's top is at z = 0, far below the scan plane.
+        # --- ground: only the dynamic mode needs a floor. One GEOM_PLANE for the whole world: plane-vs-convex
+        # contacts cost ~20 % less physics time than a box floor per copy (measured, N=32). Its unbounded box enters
+        # every ray's broad phase, but the ground's collision group is outside the rays' mask, so it is skipped there.
         self._grounds = []
         if self.motion == "dynamic":
-            half = (width / 2 + 0.5, height / 2 + 0.5, 0.05)
-            ground_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
-            cx, cy = (extent[0] + extent[1]) / 2, (extent[2] + extent[3]) / 2
-            for ox, oy in self._offsets:
-                body = p.createMultiBody(0.0, ground_shape, basePosition=(ox + cx, oy + cy, -0.05), physicsClientId=cid)
-                p.changeDynamics(body, -1, lateralFriction=_GROUND_FRICTION, physicsClientId=cid)
-                p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
-                self._grounds.append(body)
+            plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+            body = p.createMultiBody(0.0, plane, physicsClientId=cid)
+            p.changeDynamics(body, -1, lateralFriction=_GROUND_FRICTION, physicsClientId=cid)
+            p.setCollisionFilterGroupMask(body, -1, _GROUND_GROUP, _MASKS[_GROUND_GROUP], physicsClientId=cid)
+            self._grounds.append(body)
 
         # --- stage 6's free walls: one body each per copy
         self._free_walls = list(stage.dynamic_boxes)
@@ -345,12 +378,21 @@ class PyBulletSimulator(NavSimulator):
                 x, y, z, q = self._free_rest[k]
                 body = p.createMultiBody(b.mass, shape, basePosition=(ox + x, oy + y, z), baseOrientation=q,
                                          physicsClientId=cid)
-                p.changeDynamics(body, -1, localInertiaDiagonal=_inertia_diag(stage.key, b), physicsClientId=cid)
-                p.setCollisionFilterGroupMask(body, -1, _WORLD_GROUP, _ALL, physicsClientId=cid)
+                p.changeDynamics(body, -1, localInertiaDiagonal=_inertia_diag(stage.key, b),
+                                 lateralFriction=_FREE_WALL_FRICTION, physicsClientId=cid)
+                p.setCollisionFilterGroupMask(body, -1, _FREE_WALL_GROUP, _MASKS[_FREE_WALL_GROUP],
+                                              physicsClientId=cid)
                 self._free_bodies[i, k] = body
 
-        # --- robots
-        self._robots = []
+        # --- robots: the dynamic mode needs their bodies from the start; the kinematic one only for in_contact(), so
+        # they are loaded on its first call (an env checking collisions by clearance never pays for them: 160
+        # multibody links in the broad phase cost ~15 % of a 10-beam scan at N=32, measured).
+        self._robots: list[int] = []
+        if self.motion == "dynamic":
+            self._load_robots()
+
+    def _load_robots(self) -> None:
+        cid = self._client
         with resources.as_file(resources.files("tb3nav.envs").joinpath("assets", "turtlebot3_burger.urdf")) as urdf:
             for ox, oy in self._offsets:
                 body = p.loadURDF(str(urdf), basePosition=(ox, oy, 0.0), flags=p.URDF_USE_INERTIA_FROM_FILE,
@@ -364,7 +406,7 @@ class PyBulletSimulator(NavSimulator):
         caster = joint_names["caster_back_joint"]
         for body in self._robots:
             for link in range(-1, p.getNumJoints(body, physicsClientId=cid)):
-                p.setCollisionFilterGroupMask(body, link, _ROBOT_GROUP, _ALL, physicsClientId=cid)
+                p.setCollisionFilterGroupMask(body, link, _ROBOT_GROUP, _MASKS[_ROBOT_GROUP], physicsClientId=cid)
             # No air drag on the robot (Bullet's default damping of 0.04 would slow it against the unicycle).
             p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
             for j in self._wheel_joints:
@@ -393,12 +435,10 @@ class PyBulletSimulator(NavSimulator):
                 p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
                 for j in self._wheel_joints:
                     p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
-                # In kinematic mode nothing is ever stepped, so the free walls cannot have moved.
                 self._restore_free_walls(i)
-            else:
+            else:  # nothing is ever stepped in kinematic mode, so the free walls cannot have moved
                 self._body_synced[i] = False
         self._clearance_cache = None
-        self._wall_segments_cache = None
 
     def _restore_free_walls(self, copy: int) -> None:
         cid = self._client
@@ -419,7 +459,6 @@ class PyBulletSimulator(NavSimulator):
         if not duration > 0:
             raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
         self._clearance_cache = None
-        self._wall_segments_cache = None
         if self.motion == "kinematic":
             self._poses = unicycle_step(self._poses, linear, angular, float(duration))
             self._body_synced[:] = False
@@ -485,11 +524,11 @@ class PyBulletSimulator(NavSimulator):
                     threads = 1
                 hits = p.rayTestBatch(
                     ray_from[start:stop], ray_to[start:stop], numThreads=threads,
-                    collisionFilterMask=_WORLD_GROUP, physicsClientId=self._client,
+                    collisionFilterMask=_RAY_MASK, physicsClientId=self._client,
                 )
                 if len(hits) != stop - start:  # pragma: no cover - the silent failure this split avoids
                     raise RuntimeError(f"rayTestBatch returned {len(hits)} results for {stop - start} rays")
-                fractions[start:stop] = np.fromiter((h[2] for h in hits), dtype=np.float64, count=stop - start)
+                fractions[start:stop] = np.fromiter(map(_HIT_FRACTION, hits), dtype=np.float64, count=stop - start)
         finally:
             if gc_was_enabled:
                 gc.enable()
@@ -498,10 +537,9 @@ class PyBulletSimulator(NavSimulator):
         return torch.from_numpy(ranges.reshape(n, b).astype(np.float32))
 
     def _free_wall_planar(self) -> np.ndarray:
-        """``[N, K, 5]`` (cx, cy, hx, hy, yaw) of each copy's free walls in the stage frame."""
+        """``[N, K, 5]`` (cx, cy, hx, hy, yaw) of each copy's free walls in the stage frame, read from PyBullet
+        (dynamic mode). Their inertia of 1 kg m² (stage data) keeps them from tipping, so the planar pose suffices."""
         k = len(self._free_walls)
-        if self.motion == "kinematic":  # never stepped: still at rest
-            return np.broadcast_to(self._free_planar, (self.num_robots, k, 5))
         out = np.empty((self.num_robots, k, 5), dtype=np.float64)
         out[..., 2:4] = self._free_planar[:, 2:4]
         cid = self._client
@@ -520,18 +558,19 @@ class PyBulletSimulator(NavSimulator):
         px, py, _ = self._lidar_origins()
         dist = np.full(self.num_robots, self.clearance_cap, dtype=np.float64)
         inside = np.zeros(self.num_robots, dtype=bool)
+        # A point inside a box is at most min(hx, hy) from its edges, so only such near points need the inside test.
         if len(self._static_segments):
-            dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segments).min(axis=1))
-            inside |= _inside_boxes(px, py, self._static_boxes)
+            dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segments))
+            near = dist < self._static_boxes[:, 2:4].min(axis=1).max()
+            if near.any():
+                inside[near] |= _inside_boxes(px[near], py[near], self._static_boxes)
         if len(self._circles):
             centre = np.hypot(px[:, None] - self._circles[:, 0], py[:, None] - self._circles[:, 1])
             dist = np.minimum(dist, np.abs(centre - self._circles[:, 2]).min(axis=1))
             inside |= (centre < self._circles[:, 2]).any(axis=1)
-        if len(self._free_walls):
+        if self.motion == "dynamic" and len(self._free_walls):
             planar = self._free_wall_planar()
-            seg = np.stack([_segments_of(list(map(tuple, planar[i]))) for i in range(self.num_robots)]) \
-                if self.motion == "dynamic" else _segments_of(list(map(tuple, self._free_planar)))
-            dist = np.minimum(dist, _distance_to_segments(px, py, seg).min(axis=1))
+            dist = np.minimum(dist, _distance_to_segments(px, py, _segments_of(planar)))
             inside |= _inside_boxes(px, py, planar)
         # The LIDAR axis inside an obstacle (only after a teleport or a deep push): nothing is farther from safe.
         dist[inside] = 0.0
@@ -543,6 +582,8 @@ class PyBulletSimulator(NavSimulator):
         contact = clearance <= 0.0
         candidates = np.flatnonzero((clearance < self._footprint_radius + CONTACT_TOLERANCE) & ~contact)
         cid = self._client
+        if len(candidates) and not self._robots:
+            self._load_robots()
         for i in candidates.tolist():
             body = self._robots[i]
             if self.motion == "kinematic" and not self._body_synced[i]:

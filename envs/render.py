@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -78,7 +79,12 @@ def render_topdown(
     return np.asarray(img, dtype=np.uint8)
 
 
-def save_gif(frames: list[np.ndarray], path, fps: float = 6.67) -> None:
-    """Write RGB frames as an animated GIF (default: the study's 6.67 Hz control rate)."""
-    images = [Image.fromarray(f) for f in frames]
+def save_gif(frames, path, fps: float = 1 / 0.15) -> Path:
+    """Write RGB frames (``H x W x 3`` uint8) as a looping GIF, by default at the task's control rate (6.67 Hz)."""
+    if not frames:
+        raise ValueError("save_gif: no frames")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(np.asarray(frame, dtype=np.uint8)) for frame in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return path

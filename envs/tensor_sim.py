@@ -9,19 +9,23 @@ with tensor algebra instead of a physics engine:
 - **LIDAR**: every box is packed at init into its four edges, oriented counter-clockwise, in one ``[S, 4]`` tensor;
   cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
   the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
-  directions fixed in the robot frame, both cross products are one ``[k, 2] @ [2, B]`` matrix product per robot.
-  Only *front* faces are kept (``A x B < 0``: the origin lies outside the face's line), which is both the culling
-  that halves the work and the rule Bullet's convex shapes follow: a ray whose start point lies inside an obstacle
+  directions fixed in the robot frame, every cross product of every (robot, edge, beam) comes out of one
+  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots, and the hit test is folded into adds and clamps
+  (see :func:`_nearest_hits_impl`). Only *front* faces are kept (``A x B < 0``: the origin lies outside the
+  face's line), which halves the work and gives the issue's rule: a ray whose start point lies inside an obstacle
   does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a surface nearer than that is invisible)
   and a ray that meets nothing reads ``range_max``. Cylinders use the entry root of the ray-circle equation,
   written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that it stays accurate near tangency.
+  (The PyBullet backend's triangle mesh differs in one case only: a ray starting inside an obstacle sees the inner
+  side of its far face there. That needs the LIDAR within ``range_min`` of a surface, a collision state.)
 - **Culling**: a grid of 0.25 m cells over the arena (plus a ``range_max`` margin) lists, per cell, the edges that
   can be a front face within ``range_max`` of some point of the cell, and the boxes within reach of the robot's
   footprint or of the clearance cap. Each robot gathers its cell's fixed-size candidate lists, so the shapes never
   depend on the data (no host synchronisation: the step runs unchanged on CUDA). The lists are conservative by
   construction, so culling changes no result.
 - **Clearance**: exact planar distance from the LIDAR origin to the nearest box (in the box frame) or cylinder
-  surface, capped at :attr:`clearance_cap` = 0.5 m.
+  surface, 0 when the origin is inside an obstacle (as in the PyBullet backend), capped at
+  :attr:`clearance_cap` = 0.5 m.
 - **Contact**: the Burger's collision footprint from :func:`tb3nav.envs.stages.robot_facts` (base box
   0.14 x 0.14 m centred at x = -0.032 m, plus the two wheels, 0.066 x 0.018 m rectangles at y = +/-0.08 m) against
   every box by the separating-axis test and every cylinder by the rectangle-circle distance; touching counts.
@@ -46,6 +50,23 @@ __all__ = ["TensorSimulator"]
 CULL_CELL = 0.25
 #: a box edge stands for a point far away: padding for the fixed-size candidate lists, never hit, never near.
 _FAR = 1.0e6
+#: the largest footprint growth ``_contact`` supports (the near-box lists are built for it).
+MAX_CONTACT_MARGIN = 0.01
+#: default ray-casting chunk (elements of one float32 temporary) on CPU and on a GPU.
+CPU_CHUNK_ELEMENTS = 1 << 16
+GPU_CHUNK_ELEMENTS = 1 << 27
+#: scale that turns a failed hit condition (a negative margin, metres or 1/metres) into a huge negative 1/range;
+#: a miss passing within about 1e-10 m of an edge's end can read as a hit: far below float32 resolution.
+HIT_PENALTY = 1.0e12
+
+
+def _spans(obstacle: Box | Cylinder, z: float) -> bool:
+    """Whether ``obstacle`` meets height ``z``; a free (non-static) box is taken at rest on the floor, as it lies
+    after falling (stage 6's ``inner_wall_big2`` is listed floating at 0.35-0.65 m; at rest it spans 0-0.3 m)."""
+    lo, hi = obstacle.z_range
+    if isinstance(obstacle, Box) and not obstacle.static and lo > 0:
+        lo, hi = 0.0, hi - lo
+    return lo <= z <= hi
 
 
 def _box_rows(boxes: tuple[Box, ...]) -> torch.Tensor:
@@ -73,15 +94,15 @@ def _point_segment_distance(points: torch.Tensor, edges: torch.Tensor) -> torch.
     return (rel - u[..., None] * e).norm(dim=-1)
 
 
-def _point_box_surface_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
-    """Distance from points to the boundary of boxes (``boxes`` as in :func:`_box_rows`, broadcast against px, py)."""
+def _point_box_signed_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
+    """Signed distance from points to boxes (``boxes`` as in :func:`_box_rows`, broadcast against px, py): the
+    distance to the boundary outside, minus the depth below the nearest face inside."""
     cx, cy, c, s, hx, hy = boxes.unbind(-1)
     dx, dy = px - cx, py - cy
     qx = (c * dx + s * dy).abs() - hx  # > 0: outside the slab along the box's x axis
     qy = (-s * dx + c * dy).abs() - hy
     outside = torch.hypot(qx.clamp_min(0.0), qy.clamp_min(0.0))
-    inside = -torch.maximum(qx, qy)  # depth below the nearest face, for a point inside
-    return torch.where((qx > 0) | (qy > 0), outside, inside)
+    return torch.where((qx > 0) | (qy > 0), outside, torch.maximum(qx, qy))
 
 
 def _pad_lists(flags: torch.Tensor, pad_index: int) -> torch.Tensor:
@@ -109,7 +130,8 @@ class TensorSimulator(NavSimulator):
         ray_dtype: ``torch.float32`` (default, fast; ranges within a few 1e-7 m of float64 on the stages'
             scale) or ``torch.float64``. Poses are always float64. :meth:`scan` returns this dtype.
         chunk_elements: upper bound on the size of one ray-casting temporary (robots x candidate edges x beams);
-            robots are processed in chunks of that size so the temporaries stay in cache.
+            robots are processed in chunks of that size. Default: ``CPU_CHUNK_ELEMENTS`` per intra-op thread on CPU
+            (the temporaries stay in cache: 2-4x faster than one big pass, measured), ``GPU_CHUNK_ELEMENTS`` elsewhere.
 
     Example:
         >>> from tb3nav.envs.stages import load_stage
@@ -129,10 +151,12 @@ class TensorSimulator(NavSimulator):
         *,
         device: str | torch.device = "cpu",
         ray_dtype: torch.dtype = torch.float32,
-        chunk_elements: int = 1 << 20,
+        chunk_elements: int | None = None,
     ):
         if not isinstance(stage, Stage):
-            raise ValueError(f"stage: expected a tb3nav.envs.stages.Stage (load_stage(name)), got {type(stage).__name__}")
+            raise ValueError(
+                f"stage: expected a tb3nav.envs.stages.Stage (load_stage(name)), got {type(stage).__name__}"
+            )
         if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < 1:
             raise ValueError(f"num_robots: must be an int >= 1, got {num_robots!r}")
         if not isinstance(beam_angles, torch.Tensor) or beam_angles.ndim != 1 or beam_angles.numel() < 1:
@@ -141,8 +165,10 @@ class TensorSimulator(NavSimulator):
             raise ValueError("beam_angles: every angle must be finite")
         if ray_dtype not in (torch.float32, torch.float64):
             raise ValueError(f"ray_dtype: {ray_dtype!r} is not one of torch.float32, torch.float64")
-        if isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1:
-            raise ValueError(f"chunk_elements: must be an int >= 1, got {chunk_elements!r}")
+        if chunk_elements is not None and (
+            isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1
+        ):
+            raise ValueError(f"chunk_elements: must be None or an int >= 1, got {chunk_elements!r}")
         try:
             device = torch.device(device)
         except (RuntimeError, TypeError) as err:
@@ -151,7 +177,9 @@ class TensorSimulator(NavSimulator):
             raise ValueError(f"device: {device} requested but CUDA is not available; use 'cpu'")
         super().__init__(stage, num_robots, beam_angles, device=device)
         self.ray_dtype = ray_dtype
-        self.chunk_elements = chunk_elements
+        if chunk_elements is None and device.type != "cpu":  # a GPU wants few, big launches
+            chunk_elements = GPU_CHUNK_ELEMENTS
+        self.chunk_elements = chunk_elements  # None: CPU_CHUNK_ELEMENTS per intra-op thread, decided per call
         f = self.facts
         self.range_min = float(f.lidar_range_min)
         self.range_max = float(f.lidar_range_max)
@@ -159,8 +187,10 @@ class TensorSimulator(NavSimulator):
         self.clearance_cap = 0.5
 
         dev, f64 = self.device, torch.float64
-        boxes = stage.boxes
-        cylinders = stage.cylinders
+        # only what meets the scan plane (every obstacle of the six stages does; a free wall counts at rest).
+        scan_z = float(f.lidar_mount[2])
+        boxes = tuple(b for b in stage.boxes if _spans(b, scan_z))
+        cylinders = tuple(c for c in stage.cylinders if _spans(c, scan_z))
         # --- obstacles, packed once: boxes [M, 6], edges [S, 4], cylinders [C, 3]; each gets a far padding row.
         box_rows = _box_rows(boxes)
         edges = _box_edges(boxes)
@@ -180,8 +210,10 @@ class TensorSimulator(NavSimulator):
         corners_y = footprint[:, 1:2] + footprint[:, 3:4] * torch.tensor([[1.0, 1.0, -1.0, -1.0]], dtype=f64)
         self.footprint_radius = float(torch.hypot(corners_x - lx, corners_y - ly).max())
 
-        # --- culling grid over the walls' extent plus range_max: outside it no edge is within range_max.
-        xmin, xmax, ymin, ymax = stage.extent
+        # --- culling grid over every obstacle's extent plus range_max: outside it no edge is within range_max.
+        xs = torch.cat([edges[:, 0], cyl[:, 0] - cyl[:, 2], cyl[:, 0] + cyl[:, 2]])
+        ys = torch.cat([edges[:, 1], cyl[:, 1] - cyl[:, 2], cyl[:, 1] + cyl[:, 2]])
+        xmin, xmax, ymin, ymax = float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max())
         margin = self.range_max + CULL_CELL
         self._grid_origin = (xmin - margin, ymin - margin)
         self._grid_shape = (
@@ -191,7 +223,10 @@ class TensorSimulator(NavSimulator):
         gx, gy = self._grid_shape
         ix, iy = torch.meshgrid(torch.arange(gx, dtype=f64), torch.arange(gy, dtype=f64), indexing="ij")
         centres = torch.stack(
-            [self._grid_origin[0] + (ix.reshape(-1) + 0.5) * CULL_CELL, self._grid_origin[1] + (iy.reshape(-1) + 0.5) * CULL_CELL],
+            [
+                self._grid_origin[0] + (ix.reshape(-1) + 0.5) * CULL_CELL,
+                self._grid_origin[1] + (iy.reshape(-1) + 0.5) * CULL_CELL,
+            ],
             dim=-1,
         )  # [G, 2]
         half_diag = CULL_CELL * math.sqrt(0.5) + 1e-6
@@ -209,7 +244,8 @@ class TensorSimulator(NavSimulator):
             # distance from the cell centre to each box as a region (0 inside): the box holding the nearest
             # surface within the cap, and any box the footprint can touch, are within reach of the whole cell.
             box_dist = _point_box_region_distance(centres[:, None, 0], centres[:, None, 1], box_rows[None])
-            near_reach = max(self.clearance_cap, self.footprint_radius) + half_diag
+            contact_reach = self.footprint_radius + MAX_CONTACT_MARGIN * math.sqrt(2.0)
+            near_reach = max(self.clearance_cap, contact_reach) + half_diag
             near_box_flags = box_dist <= near_reach
         else:  # pragma: no cover - every stage has walls
             ray_flags = torch.zeros(centres.shape[0], 0, dtype=torch.bool)
@@ -218,6 +254,7 @@ class TensorSimulator(NavSimulator):
         ray_flags = torch.cat([ray_flags, torch.zeros(1, ray_flags.shape[1], dtype=torch.bool)])
         near_box_flags = torch.cat([near_box_flags, torch.zeros(1, near_box_flags.shape[1], dtype=torch.bool)])
         self._ray_candidates = _pad_lists(ray_flags, self.num_edges).to(dev)  # [G + 1, Ke] into edges (+ pad)
+        self._ray_counts = ray_flags.sum(1).to(dev)  # [G + 1] edges listed per cell (the rest is padding)
         self._near_candidates = _pad_lists(near_box_flags, self.num_boxes).to(dev)  # [G + 1, Kb] into boxes (+ pad)
 
         pad_edge = torch.tensor([[_FAR, _FAR, _FAR, _FAR]], dtype=f64)  # A x B = 0: never a front face
@@ -231,6 +268,7 @@ class TensorSimulator(NavSimulator):
         ang = self.beam_angles
         self._cross_rhs = torch.stack([-torch.sin(ang), torch.cos(ang)]).to(ray_dtype)
         self._dot_rhs = torch.stack([torch.cos(ang), torch.sin(ang)]).to(ray_dtype)
+        self._hit_rhs = torch.cat([self._cross_rhs, torch.ones_like(self._cross_rhs[:1])])  # [3, B]
         self._poses = torch.zeros(self.num_robots, 3, dtype=f64, device=dev)
         sx, sy, syaw = stage.start_pose
         self._poses[:] = torch.tensor([sx, sy, math.atan2(math.sin(syaw), math.cos(syaw))], dtype=f64, device=dev)
@@ -238,16 +276,21 @@ class TensorSimulator(NavSimulator):
     # ------------------------------------------------------------------ NavSimulator API
     def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
         """Teleport robots ``ids`` to ``poses`` (yaw wrapped to (-pi, pi]); the free walls are static here, so
-        there is nothing else to restore."""
+        there is nothing else to restore. ``ids`` may also be a ``[N]`` bool mask. On CPU, ids outside
+        ``[0, N)`` raise ValueError (on a GPU the check would synchronise, so it is left to the indexing)."""
         ids = torch.as_tensor(ids, device=self.device)
         if ids.dtype == torch.bool:
             if ids.shape != (self.num_robots,):
                 raise ValueError(f"ids: a bool mask must have shape ({self.num_robots},), got {tuple(ids.shape)}")
             ids = ids.nonzero().squeeze(-1)
         ids = ids.to(torch.long).reshape(-1)
+        if self.device.type == "cpu" and ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.num_robots):
+            raise ValueError(f"ids: must be in [0, {self.num_robots}), got {ids.tolist()}")
         poses = torch.as_tensor(poses, device=self.device).to(torch.float64)
         if poses.shape != (ids.numel(), 3):
-            raise ValueError(f"poses: expected shape ({ids.numel()}, 3) for {ids.numel()} ids, got {tuple(poses.shape)}")
+            raise ValueError(
+                f"poses: expected shape ({ids.numel()}, 3) for {ids.numel()} ids, got {tuple(poses.shape)}"
+            )
         yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
         self._poses[ids] = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
 
@@ -257,33 +300,37 @@ class TensorSimulator(NavSimulator):
         angular = torch.as_tensor(angular, device=self.device).to(torch.float64).reshape(-1)
         if linear.shape != (self.num_robots,) or angular.shape != (self.num_robots,):
             raise ValueError(
-                f"linear/angular: expected shape ({self.num_robots},), got {tuple(linear.shape)} / {tuple(angular.shape)}"
+                f"linear/angular: expected shape ({self.num_robots},), "
+                f"got {tuple(linear.shape)} / {tuple(angular.shape)}"
             )
+        if not float(duration) > 0:
+            raise ValueError(f"duration: must be > 0 s, got {duration!r}")
         self._poses = unicycle_step(self._poses, linear, angular, float(duration))
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
 
     def scan(self) -> torch.Tensor:
-        n = self.num_robots
-        beams = self._cross_rhs.shape[1]
-        per_robot = max(self._ray_candidates.shape[1] + self.num_cylinders, 1) * beams
-        chunk = max(1, self.chunk_elements // per_robot)
-        if chunk >= n:
-            return self._scan_rows(self._poses)
-        return torch.cat([self._scan_rows(self._poses[i : i + chunk]) for i in range(0, n, chunk)])
+        return self._scan_rows(self._poses)
 
     def clearance(self) -> torch.Tensor:
         ox, oy, _, _ = self._lidar_origins(self._poses)
         boxes = self._boxes[self._near_candidates[self._cells(ox, oy)]]  # [N, Kb, 6]
-        dist = _point_box_surface_distance(ox[:, None], oy[:, None], boxes).amin(1)
+        # signed: negative inside a box (depth), and inside anything the clearance is 0, as in the PyBullet backend
+        dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes).amin(1)
         if self.num_cylinders:
             cyl = self._cylinders
             to_centre = torch.hypot(ox[:, None] - cyl[:, 0], oy[:, None] - cyl[:, 1])
-            dist = torch.minimum(dist, (to_centre - cyl[:, 2]).abs().amin(1))
-        return dist.clamp(max=self.clearance_cap)
+            dist = torch.minimum(dist, (to_centre - cyl[:, 2]).amin(1))
+        return dist.clamp(min=0.0, max=self.clearance_cap)
 
     def in_contact(self) -> torch.Tensor:
+        """Footprint (base box and wheels) touching or overlapping any box or cylinder; touching counts."""
+        return self._contact(0.0)
+
+    def _contact(self, margin: float) -> torch.Tensor:
+        """In contact with the footprint's rectangles grown by ``margin`` on every side (square corners: a
+        conservative stand-in for a distance test within ``margin``; at most MAX_CONTACT_MARGIN)."""
         x, y, yaw = self._poses.unbind(-1)
         ox, oy, _, _ = self._lidar_origins(self._poses)
         c, s = torch.cos(yaw), torch.sin(yaw)
@@ -300,7 +347,7 @@ class TensorSimulator(NavSimulator):
             ca = cr * bc + sr * bs  # cos / sin of the box's yaw relative to the robot
             sa = cr * bs - sr * bc
             aca, asa = ca.abs(), sa.abs()
-            hx, hy = fp[:, 2], fp[:, 3]
+            hx, hy = fp[:, 2] + margin, fp[:, 3] + margin
             # separating-axis test of two rectangles (Gottschalk et al. 1996, OBBTree), touching counts.
             sep = (qx.abs() > hx + bhx * aca + bhy * asa) | (qy.abs() > hy + bhx * asa + bhy * aca)
             sep |= (qx * ca + qy * sa).abs() > hx * aca + hy * asa + bhx
@@ -311,7 +358,9 @@ class TensorSimulator(NavSimulator):
             dx, dy = cyl[:, 0] - x[:, None], cyl[:, 1] - y[:, None]  # [N, C]
             lx = (c[:, None] * dx + s[:, None] * dy)[..., None] - fp[:, 0]  # [N, C, P]
             ly = (-s[:, None] * dx + c[:, None] * dy)[..., None] - fp[:, 1]
-            gap = torch.hypot((lx.abs() - fp[:, 2]).clamp_min(0.0), (ly.abs() - fp[:, 3]).clamp_min(0.0))
+            gap = torch.hypot(
+                (lx.abs() - fp[:, 2] - margin).clamp_min(0.0), (ly.abs() - fp[:, 3] - margin).clamp_min(0.0)
+            )
             contact |= (gap <= cyl[:, 2, None]).any(2).any(1)
         return contact
 
@@ -331,44 +380,111 @@ class TensorSimulator(NavSimulator):
         cell = fx.clamp(0, gx - 1).to(torch.long) * gy + fy.clamp(0, gy - 1).to(torch.long)
         return torch.where(inside, cell, torch.full_like(cell, gx * gy))
 
+    def _nearest_hits_by_count(self, stacked: torch.Tensor, counts: torch.Tensor, chunk: int) -> torch.Tensor:
+        """CPU only: robots sorted by their cell's number of candidate edges, each chunk cut to its longest list.
+
+        The lists hold their edges first and the padding last, so dropping the tail of a chunk's lists drops only
+        padding. Most cells list far fewer edges than the worst one (stage 6: 17.7 on average inside the arena,
+        33 at most), and on a CPU reading the counts costs nothing; on a GPU it would synchronise, so the GPU path
+        keeps the fixed width.
+        """
+        n, beams = stacked.shape[1], self._cross_rhs.shape[1]
+        sorted_counts, order = torch.sort(counts, descending=True, stable=True)
+        sorted_counts = sorted_counts.tolist()
+        best = torch.empty(n, beams, dtype=stacked.dtype, device=stacked.device)
+        i = 0
+        while i < n:
+            width = max(sorted_counts[i], 1)
+            rows = max(1, chunk // (width * beams))
+            ids = order[i : i + rows]
+            best[ids] = _nearest_hits_impl(stacked[:, ids, :width], self._hit_rhs)
+            i += rows
+        return best
+
     def _scan_rows(self, poses: torch.Tensor) -> torch.Tensor:
         """Ranges ``[n, B]`` for the robots at ``poses`` ``[n, 3]``."""
         dt = self.ray_dtype
         ox, oy, c, s = self._lidar_origins(poses)
-        cand = self._edges[self._ray_candidates[self._cells(ox, oy)]]  # [n, K, 4] float64
-        # endpoints relative to the LIDAR origin, rotated into the robot frame, still in float64.
-        ax, ay = cand[..., 0] - ox[:, None], cand[..., 1] - oy[:, None]
-        bx, by = cand[..., 2] - ox[:, None], cand[..., 3] - oy[:, None]
-        cr, sr = c[:, None], s[:, None]
-        ax, ay = cr * ax + sr * ay, -sr * ax + cr * ay
-        bx, by = cr * bx + sr * by, -sr * bx + cr * by
-        a_cross_b = ax * by - ay * bx  # < 0: the origin is on the outer side, the edge is a front face
-        # 1 / range = (d x A - d x B) * weight; weight 0 removes back faces and the padding rows.
-        weight = torch.where(a_cross_b < 0, -1.0 / a_cross_b.clamp(max=-1e-300), torch.zeros_like(a_cross_b))
-        a = torch.stack([ax, ay], dim=-1).to(dt)
-        minus_b = torch.stack([-bx, -by], dim=-1).to(dt)
-        d_cross_a = a @ self._cross_rhs  # [n, K, B]
-        b_cross_d = minus_b @ self._cross_rhs  # = -(d x B)
-        inv_range = (d_cross_a + b_cross_d).mul_(weight.to(dt)[..., None])
-        hit = (torch.minimum(d_cross_a, b_cross_d) >= 0) & (inv_range <= 1.0 / self.range_min)
-        best = torch.where(hit, inv_range, torch.zeros((), dtype=dt, device=inv_range.device)).amax(1)  # [n, B]
-        ranges = best.reciprocal()  # no hit: 1 / 0 = inf
+        cells = self._cells(ox, oy)
+        cand = self._edges[self._ray_candidates[cells]]  # [n, K, 4] float64
+        n, k = cand.shape[0], cand.shape[1]
+        # endpoints relative to the LIDAR origin, rotated into the robot frame, cross products and weights in
+        # float64 (float32 here costs up to 1e-5 m on long walls, measured); only the [n, K, B] work in ray_dtype.
+        origin = torch.stack([ox, oy], -1)
+        rel = cand.view(n, k, 2, 2) - origin[:, None, None, :]  # [n, K, endpoint, xy]
+        cr, sr = c[:, None, None], s[:, None, None]
+        rel_x, rel_y = rel[..., 0], rel[..., 1]
+        ends = torch.stack([cr * rel_x + sr * rel_y, cr * rel_y - sr * rel_x], -1)  # [n, K, endpoint, xy]
+        a, b = ends[:, :, 0], ends[:, :, 1]  # [n, K, 2]
+        a_cross_b = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]  # < 0: the origin is outside: a front face
+        # 1 / range = d x (A - B) / -(A x B) for a hit; weight 0 removes back faces and the padding rows.
+        weight = (-1.0 / a_cross_b.clamp(max=-1e-300)).mul_(a_cross_b < 0)
+        stacked = torch.zeros(4, n, k, 3, dtype=dt, device=a.device)  # filled in place: cat/stack cost 3x more
+        stacked[0, ..., :2] = (a - b).mul_(weight[..., None])  # the chord; copies round to ray_dtype
+        stacked[1, ..., :2] = a
+        stacked[2, ..., :2] = b.neg()
+        torch.neg(stacked[0, ..., :2], out=stacked[3, ..., :2])
+        stacked[3, ..., 2] = 1.0 / self.range_min
+        chunk = self.chunk_elements
+        beams = self._cross_rhs.shape[1]
+        if chunk is None:  # CPU default, scaled by the intra-op threads that share each chunk
+            chunk = CPU_CHUNK_ELEMENTS * max(1, torch.get_num_threads())
+        if self.device.type != "cpu":  # fixed shapes: no host synchronisation
+            rows = max(1, chunk // max(k * beams, 1))
+            best = torch.cat([_nearest_hits_impl(stacked[:, i : i + rows], self._hit_rhs) for i in range(0, n, rows)])
+        else:
+            best = self._nearest_hits_by_count(stacked, self._ray_counts[cells], chunk)
+        ranges = best.clamp_(min=0.0).reciprocal_()  # no hit: 1 / 0 = inf
         if self.num_cylinders:
             cyl = self._cylinders
             cx, cy = cyl[:, 0] - ox[:, None], cyl[:, 1] - oy[:, None]  # [n, C] float64
+            cr, sr = c[:, None], s[:, None]
             centre = torch.stack([cr * cx + sr * cy, -sr * cx + cr * cy], dim=-1).to(dt)  # robot frame
             along = centre @ self._dot_rhs  # [n, C, B]: d . c
-            offset = centre @ self._cross_rhs  # d x c: perpendicular offset of the centre from the beam
+            offset = (centre @ self._cross_rhs).abs_()  # |d x c|: distance of the centre from the beam's line
             radius = cyl[:, 2].to(dt)[None, :, None]
-            disc = (radius - offset.abs()) * (radius + offset.abs())
-            entry = along - disc.clamp_min(0).sqrt()
-            valid = (disc >= 0) & (entry >= self.range_min)
-            ranges = torch.minimum(ranges, torch.where(valid, entry, torch.full_like(entry, math.inf)).amin(1))
+            disc = (radius - offset).mul_(radius + offset)  # (r - h)(r + h): no cancellation near tangency
+            entry = along - disc.clamp(min=0.0).sqrt_()
+            # a miss (disc < 0) or an entry nearer than range_min (ray starting inside the circle, or the circle
+            # within range_min) is pushed beyond range_max.
+            bad = disc.neg_().clamp_(min=0.0).add_(torch.rsub(entry, self.range_min).clamp_(min=0.0))
+            entry = entry.add_(bad, alpha=HIT_PENALTY)
+            ranges = torch.minimum(ranges, entry.amin(1))
         return ranges.clamp(max=self.range_max)
 
 
+def _nearest_hits_impl(stacked: torch.Tensor, cross_rhs: torch.Tensor) -> torch.Tensor:
+    """Largest 1/range over the candidate edges for every beam: ``[n, B]``, <= 0 where nothing is hit.
+
+    ``stacked`` is ``[4, n, K, 3]`` per robot and edge: ``(chord, 0)``, ``(A, 0)``, ``(-B, 0)`` and
+    ``(-chord, 1/range_min)`` with ``chord = (A - B) * weight``, so that one matrix product with ``cross_rhs``
+    (``[3, B]``: ``-sin``, ``cos``, ``1``) gives ``1/range = d x chord``, ``d x A``, ``B x d`` and
+    ``1/range_min - 1/range`` for every beam ``d``. Only that product, mul/min/clamp and adds touch the
+    ``[n, K, B]`` temporaries: comparisons, bool masks and ``torch.where`` cost 4-15x more per element on CPU
+    (measured). A hit on a front face needs ``d x A`` and ``B x d`` of the same sign and a positive ``1/range``
+    (then both are >= 0), and ``1/range <= 1/range_min``. ``margin = min((d x A)(B x d), 1/range_min - 1/range)``
+    is >= 0 exactly for those; adding ``HIT_PENALTY * min(margin, 0)`` leaves hits unchanged and sends every other
+    pair far below zero, so the max over edges is the nearest hit.
+    """
+    _, n, k, _ = stacked.shape
+    products = (stacked.reshape(-1, 3) @ cross_rhs).view(4, n, k, -1)  # one GEMM for all four
+    inv_range, margin, other_side, near_margin = products.unbind(0)
+    margin = margin.mul_(other_side)
+    margin = torch.minimum(margin, near_margin, out=margin).clamp_(max=0.0)
+    inv_range = inv_range.add_(margin, alpha=HIT_PENALTY)
+    if inv_range.shape[-1] >= 64:
+        return inv_range.amax(1)
+    # few beams: amax over the middle dim of [n, K, B] runs 3x slower than a tree of elementwise maxima (measured)
+    k = inv_range.shape[1]
+    while k > 1:
+        half = (k + 1) // 2  # overlapping halves: max is idempotent
+        inv_range = torch.maximum(inv_range[:, :half], inv_range[:, k - half : k])
+        k = half
+    return inv_range[:, 0]
+
+
 def _point_box_region_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
-    """Distance from points to boxes as filled regions (0 inside), broadcast like :func:`_point_box_surface_distance`."""
+    """Distance from points to boxes as filled regions (0 inside), broadcast like :func:`_point_box_signed_distance`."""
     cx, cy, c, s, hx, hy = boxes.unbind(-1)
     dx, dy = px - cx, py - cy
     qx = ((c * dx + s * dy).abs() - hx).clamp_min(0.0)

@@ -3,7 +3,8 @@
 The loop never asks which algorithm it runs. It asks an :class:`Algorithm` for:
 - the env transforms it needs (recurrent-state primers, ...), its replay buffer, and its policies;
 - how many updates are due per env step (``updates_per_env_step``; the loop keeps an exact running count, so the
-  ratio holds whatever the number of parallel robots) and how many random prefill steps come first;
+  ratio holds whatever the number of parallel robots) and how many random prefill steps come first (after the
+  prefill the total update count is ``round((env_steps - prefill_steps) * updates_per_env_step)``);
 - one update from one replayed batch, returning detached scalar metrics;
 - a state dict holding every network, optimiser, normaliser and counter of its own.
 
@@ -36,7 +37,8 @@ class Algorithm(abc.ABC):
 
     def env_transforms(self) -> list[Transform]:
         """Transforms appended to the batched env before collection and evaluation (e.g. InitTracker and
-        TensorDictPrimer for a recurrent state). Default: none."""
+        TensorDictPrimer for a recurrent state). Called once per env (training and evaluation envs), so it must
+        return new transform instances on each call. Default: none."""
         return []
 
     @abc.abstractmethod

@@ -106,12 +106,14 @@
   </link>
 
   <!-- rear caster: a sphere of radius 0.005 at (-0.081, 0, -0.004) in base_link (stages.json robot.caster), i.e.
-       its lowest point 1 mm above the ground: the robot tilts back onto it by about 0.5 degrees.
+       the data puts its lowest point 1 mm above the ground; we lower it by that 1 mm (z -0.005) so that the robot,
+       whose centre of mass is behind the axle, rests level on wheels and caster at z = 0 instead of rocking back
+       at every reset.
        mass 0.005 kg (stages.json robot.mass_kg.caster); its friction is set to zero by the simulator. -->
   <joint name="caster_back_joint" type="fixed">
     <parent link="base_link"/>
     <child link="caster_back_link"/>
-    <origin xyz="-0.081 0 -0.004" rpy="0 0 0"/>
+    <origin xyz="-0.081 0 -0.005" rpy="0 0 0"/>
   </joint>
 
   <link name="caster_back_link">

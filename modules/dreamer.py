@@ -1,0 +1,542 @@
+"""DreamerV3 with an MLP (VAE-style) LIDAR encoder, as a :class:`tb3nav.platform.algorithm.Algorithm`.
+
+Hafner et al. 2023, "Mastering Diverse Domains through World Models" (https://arxiv.org/abs/2301.04104), composed
+from TorchRL 0.15's parts: the networks of :mod:`tb3nav.modules.world_model` (``RSSMPriorV3`` block GRU,
+``RSSMPosteriorV3``, ``RSSMRolloutV3``, ``DreamerV3MLP``, ``SymExpTwoHot``), ``DreamerV3ModelLoss`` /
+``DreamerV3ActorLoss`` / ``DreamerV3ValueLoss`` / ``DreamerV3Loss``, one ``DreamerV3Optimizer`` (three parameter
+groups: model, actor, critic) and ``DreamerV3OptimizationStepper`` (eager by default; ``compile_train_step`` /
+``cudagraph`` are config flags).
+
+Discount. The study's discount 0.997 is encoded as TorchRL's recipe does: the continuation head is trained
+towards ``discount * (1 - terminated)`` (``continue_target_scale``), the imagination λ-returns use ``gamma=1``
+with those continuations, and the replay value targets use ``continuation_horizon = 1 / (1 - discount)``.
+
+Replay. A ``TensorDictReplayBuffer`` over ``LazyTensorStorage(ndim=2)`` holds one column per robot (time along
+dim 0; the loop's ``[N, T]`` batches are written with ``dim_extend=1``). TorchRL's ``SliceSampler`` draws
+``seq_len``-long slices inside one robot's stream (``end_key`` = :data:`STREAM_END_KEY`, which is never set), so a
+slice may cross an episode boundary: the RSSM resets there on the stored ``is_init`` (as DreamerV3's replay does,
+and short episodes such as an early goal or crash are not dropped). Stored keys (:data:`STORED_KEYS`):
+``action``, ``is_init``, ``("next", observation | reward | done | terminated | truncated)``; the posterior
+state/belief are not stored: each slice starts from the zero state (``is_init`` forced at its first step).
+
+Parameter counts (``num_parameters``; trainable only: the slow critic is a non-trainable copy and is excluded), study
+preset, against the study's 4,163,089 / 4,521,839 for 10 / 360 beams:
+
+    part       10 beams    360 beams
+    encoder   1,060,864    1,240,064   5 x (Linear + RMSNorm) of 512, input beams + 4
+    rssm        824,576      824,576   block GRU (8 blocks) 363,776 + prior MLP 197,888 + posterior 262,912
+    decoder   1,323,022    1,502,572   5 x 512 hidden + Linear(512, beams + 4)
+    heads       461,056      461,056   reward 2 x 256 + 255 bins (263,167), continuation 2 x 256 + 1 (197,889)
+    actor       198,660      198,660   2 x 256 + loc and scale heads
+    critic      263,167      263,167   2 x 256 + 255 bins
+    total     4,131,345    4,490,095   -31,744 (-0.76 % / -0.70 %)
+
+The beam-dependent part matches the study exactly: 4,521,839 - 4,163,089 = 358,750 = 350 x 512 (encoder input
+weights) + 350 x 513 (decoder output weights and biases). The 31,744 parameters we lack are therefore in the
+beam-independent networks (latent model, heads, actor, critic), whose breakdown the study does not give; plausible
+sources are implementation details such as norm layers with biases, an extra bias/scale per projection, or a
+different block-GRU input layout. The gap is 0.7 %, far inside the 10 % tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer, Unbounded
+from torchrl.envs import EnvBase, InitTracker, TensorDictPrimer, Transform
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import RSSMStateEstimatorV3
+from torchrl.objectives import (
+    DreamerV3ActorLoss,
+    DreamerV3Loss,
+    DreamerV3ModelLoss,
+    DreamerV3ValueLoss,
+    SoftUpdate,
+    ValueEstimators,
+)
+from torchrl.objectives.dreamer_v3 import symlog
+from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3Optimizer
+
+from tb3nav.modules.world_model import (
+    WorldModelSizes,
+    build_actor,
+    build_continuation_model,
+    build_critic,
+    build_imagination_env,
+    build_world_model,
+)
+from tb3nav.platform.algorithm import Algorithm
+from tb3nav.platform.config import AlgoConfig, register_algo_schema
+
+__all__ = ["DreamerV3Config", "DreamerV3", "build_dreamerv3", "STORED_KEYS", "STREAM_END_KEY", "SequenceReplayBuffer"]
+
+#: Marks the end of a robot's stream for the SliceSampler; written as all-False by :class:`SequenceReplayBuffer`, so
+#: the only boundaries are the storage's write cursor (slices then cross episode ends, the RSSM resets on is_init).
+STREAM_END_KEY = ("collector", "stream_end")
+
+
+@dataclass
+class DreamerV3Config(AlgoConfig):
+    """DreamerV3 hyperparameters; the defaults are the study's preset (``conf/algo/dreamerv3.yaml`` repeats them).
+
+    World model (see :class:`tb3nav.modules.world_model.WorldModelSizes`): ``deter``, ``hidden``, ``stoch`` x
+    ``classes``, ``num_blocks``, ``dynamics_layers``, ``prior_layers``, ``posterior_layers``, ``encoder_layers`` x
+    ``encoder_units``, ``decoder_layers`` x ``decoder_units``, ``head_layers`` x ``head_units`` (reward and
+    continuation), ``num_bins``, ``unimix``, ``norm_eps``.
+    Behaviour: ``actor_layers`` x ``actor_units``, ``critic_layers`` x ``critic_units``, ``policy_min_std`` /
+    ``policy_max_std``, ``imagination_horizon``, ``discount`` (see the module docstring), ``lmbda``,
+    ``entropy_bonus``, ``use_reinforce`` (REINFORCE gradients, DreamerV3's choice, or dynamics/reparameterised
+    gradients through the model), ``return_norm_*`` (EMA of the 5-95 % return percentiles), ``slow_critic_*``.
+    Losses: ``free_bits`` (nats), ``lambda_dynamic`` / ``lambda_representation`` (KL balancing), ``lambda_reco``,
+    ``lambda_reward``, ``lambda_continue``, ``replay_value_loss_weight``.
+    Optimiser (``DreamerV3Optimizer``: LaProp + AGC): ``model_lr``, ``actor_lr``, ``critic_lr``, ``agc``,
+    ``optimizer_eps``, ``lr_warmup_steps``.
+    Replay: ``batch_size`` x ``seq_len`` per update, ``train_ratio`` (replayed steps per env step),
+    ``replay_capacity`` (transitions), ``prefill_steps`` (random env steps before learning; raised to
+    ``num_robots * seq_len`` so that every robot's stream holds one slice).
+    Execution: ``compile_train_step``, ``cudagraph`` (CUDA only), ``rssm_scan_unroll``, ``mixed_precision``.
+    ``observation_key``: the env's flat observation entry.
+    """
+
+    name: str = "dreamerv3"
+    builder: str = "tb3nav.modules.dreamer:build_dreamerv3"
+    observation_key: str = "observation"
+    # world model
+    deter: int = 256
+    hidden: int = 256
+    stoch: int = 16
+    classes: int = 16
+    num_blocks: int = 8
+    dynamics_layers: int = 1
+    prior_layers: int = 2
+    posterior_layers: int = 1
+    encoder_layers: int = 5
+    encoder_units: int = 512
+    decoder_layers: int = 5
+    decoder_units: int = 512
+    head_layers: int = 2
+    head_units: int = 256
+    num_bins: int = 255
+    unimix: float = 0.01
+    norm_eps: float = 1e-4
+    # actor-critic
+    actor_layers: int = 2
+    actor_units: int = 256
+    critic_layers: int = 2
+    critic_units: int = 256
+    policy_min_std: float = 0.1
+    policy_max_std: float = 1.0
+    imagination_horizon: int = 15
+    discount: float = 0.997
+    lmbda: float = 0.95
+    entropy_bonus: float = 3e-4
+    use_reinforce: bool = True
+    return_norm_rate: float = 0.01
+    return_norm_low_quantile: float = 0.05
+    return_norm_high_quantile: float = 0.95
+    return_norm_min_scale: float = 1.0
+    slow_critic_regularization: float = 1.0
+    slow_critic_tau: float = 0.02
+    # world-model loss
+    free_bits: float = 1.0
+    lambda_dynamic: float = 1.0
+    lambda_representation: float = 0.1
+    lambda_reco: float = 1.0
+    lambda_reward: float = 1.0
+    lambda_continue: float = 1.0
+    replay_value_loss_weight: float = 0.3
+    # optimiser
+    model_lr: float = 1e-4
+    actor_lr: float = 3e-5
+    critic_lr: float = 3e-5
+    agc: float = 0.3
+    optimizer_eps: float = 1e-20
+    lr_warmup_steps: int = 1000
+    # replay
+    batch_size: int = 16
+    seq_len: int = 64
+    train_ratio: float = 512.0
+    replay_capacity: int = 500_000
+    prefill_steps: int = 500
+    # execution
+    compile_train_step: bool = False
+    cudagraph: bool = False
+    rssm_scan_unroll: int = 8
+    mixed_precision: bool = False
+    presets: dict[str, Any] = field(default_factory=dict)
+
+    def sizes(self) -> WorldModelSizes:
+        """The world-model sizes of this config."""
+        names = {f.name for f in dataclasses.fields(WorldModelSizes)}
+        return WorldModelSizes(**{name: getattr(self, name) for name in names})
+
+    def validate(self) -> "DreamerV3Config":
+        """Raise ``ValueError`` naming the first invalid field."""
+        positive = ["deter", "hidden", "stoch", "classes", "num_blocks", "encoder_layers", "encoder_units",
+                    "decoder_layers", "decoder_units", "head_layers", "head_units", "actor_layers", "actor_units",
+                    "critic_layers", "critic_units", "imagination_horizon", "batch_size", "seq_len",
+                    "replay_capacity", "num_bins", "rssm_scan_unroll"]
+        for name in positive:
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.deter % self.num_blocks:
+            raise ValueError(f"algo.deter ({self.deter}) must be divisible by algo.num_blocks ({self.num_blocks})")
+        if not 0.0 < self.discount < 1.0:
+            raise ValueError(f"algo.discount must be in (0, 1), got {self.discount}")
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"algo.lmbda must be in [0, 1], got {self.lmbda}")
+        if not 0.0 <= self.unimix < 1.0:
+            raise ValueError(f"algo.unimix must be in [0, 1), got {self.unimix}")
+        if not 0.0 < self.slow_critic_tau <= 1.0:
+            raise ValueError(f"algo.slow_critic_tau must be in (0, 1], got {self.slow_critic_tau}")
+        if self.train_ratio <= 0:
+            raise ValueError(f"algo.train_ratio must be > 0, got {self.train_ratio}")
+        if self.prefill_steps < 0:
+            raise ValueError(f"algo.prefill_steps must be >= 0, got {self.prefill_steps}")
+        for name in ("model_lr", "actor_lr", "critic_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        return self
+
+
+register_algo_schema("dreamerv3", DreamerV3Config)
+
+
+def coerce_config(cfg: DreamerV3Config | Mapping | DictConfig) -> DreamerV3Config:
+    """A validated :class:`DreamerV3Config` from a dataclass, a dict or a Hydra ``DictConfig``."""
+    if isinstance(cfg, DreamerV3Config):
+        return cfg.validate()
+    if isinstance(cfg, DictConfig):
+        cfg = OmegaConf.to_container(cfg, resolve=True)
+    if not isinstance(cfg, Mapping):
+        raise ValueError(f"algo config must be a DreamerV3Config or a mapping, got {type(cfg).__name__}")
+    allowed = {f.name for f in dataclasses.fields(DreamerV3Config)}
+    unknown = sorted(set(cfg) - allowed - {"defaults"})
+    if unknown:
+        raise ValueError(f"unknown algo field(s) {unknown}; allowed: {sorted(allowed)}")
+    return DreamerV3Config(**{k: v for k, v in cfg.items() if k in allowed}).validate()
+
+
+def stored_keys(observation_key: NestedKey = "observation") -> list[NestedKey]:
+    """The replay entries (everything the learner reads, nothing else)."""
+    obs = ("next", *observation_key) if isinstance(observation_key, tuple) else ("next", observation_key)
+    return ["action", "is_init", obs, ("next", "reward"), ("next", "done"), ("next", "terminated"),
+            ("next", "truncated")]
+
+
+STORED_KEYS = stored_keys()
+
+
+class SequenceReplayBuffer(TensorDictReplayBuffer):
+    """A ``TensorDictReplayBuffer`` that keeps only ``keys`` of each extended batch and marks no stream end.
+
+    ``extend`` takes the loop's ``[N, T]`` collector batches (robots x time); the storage must be
+    ``LazyTensorStorage(..., ndim=2)`` with ``dim_extend=1``, so each robot is one column.
+    """
+
+    def __init__(self, *, keys: list[NestedKey], **kwargs):
+        super().__init__(**kwargs)
+        self._stored_keys = list(keys)
+
+    def extend(self, data: TensorDictBase, *args, **kwargs):
+        if data.ndim != 2:
+            raise ValueError(f"expected a [num_robots, time] batch, got batch_size {tuple(data.batch_size)}")
+        missing = [k for k in self._stored_keys if k not in data.keys(True)]
+        if missing:
+            raise ValueError(f"the collected batch lacks the replay keys {missing}")
+        data = data.select(*self._stored_keys)
+        data.set(STREAM_END_KEY, torch.zeros(*data.batch_size, 1, dtype=torch.bool, device=data.device))
+        return super().extend(data, *args, **kwargs)
+
+
+class _ExplorationPolicy(TensorDictModuleBase):
+    """Runs ``policy`` under a fixed exploration type, whatever the global mode (a compiled learner step can leave
+    tensordict's global exploration type at DETERMINISTIC: shared/notes/performance.md)."""
+
+    def __init__(self, policy: TensorDictModuleBase, exploration_type: ExplorationType):
+        super().__init__()
+        self.policy, self.exploration_type = policy, exploration_type
+        self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        with set_exploration_type(self.exploration_type):
+            return self.policy(tensordict)
+
+
+def _carry(state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor):
+    return state, belief, action
+
+
+class DreamerV3(Algorithm):
+    """DreamerV3 on a batched env with a flat observation and a bounded continuous action.
+
+    Args:
+        cfg: the algorithm config.
+        obs_dim: width of ``cfg.observation_key``.
+        action_spec: the env's *unbatched* ``Bounded`` action spec.
+        num_robots: batch size of the env (for the prefill floor).
+        device: where networks and updates live (replay stays on the CPU).
+
+    Acting keys (policies read ``observation``, ``is_init``, ``state``, ``belief``, ``previous_action``; write
+    ``symlog_observation``, ``encoded_latents``, ``state``, ``belief`` (the posterior of the current observation),
+    ``loc``, ``scale``, ``action``, ``action_log_prob`` and carry ``("next", state | belief | previous_action)``).
+    """
+
+    def __init__(self, cfg: DreamerV3Config, *, obs_dim: int, action_spec: Bounded, num_robots: int = 1,
+                 device: torch.device | str = "cpu"):
+        cfg = coerce_config(cfg)
+        if not isinstance(action_spec, Bounded) or action_spec.ndim != 1:
+            raise ValueError(f"DreamerV3 needs an unbatched 1-D Bounded action spec, got {action_spec}")
+        self.cfg, self.device = cfg, torch.device(device)
+        if cfg.cudagraph and self.device.type != "cuda":
+            raise ValueError(f"algo.cudagraph=true needs a CUDA device, got device={self.device}")
+        self.obs_dim, self.action_dim, self.num_robots = int(obs_dim), int(action_spec.shape[-1]), int(num_robots)
+        self.sizes = sizes = cfg.sizes()
+        self.updates_per_env_step = cfg.train_ratio / (cfg.batch_size * cfg.seq_len)
+        self.prefill_steps = max(int(cfg.prefill_steps), self.num_robots * cfg.seq_len)
+        self.num_updates = 0
+
+        with torch.device(self.device):
+            self.parts = parts = build_world_model(obs_dim, self.action_dim, sizes, observation_key=cfg.observation_key)
+            action_spec = action_spec.clone().to(self.device)
+            self.imagination_env = build_imagination_env(parts, sizes, action_spec, device=self.device)
+            self.continuation = build_continuation_model(parts)
+            self.actor = build_actor(sizes, action_spec, depth=cfg.actor_layers, num_cells=cfg.actor_units,
+                                     min_std=cfg.policy_min_std, max_std=cfg.policy_max_std)
+            self.critic = build_critic(sizes, depth=cfg.critic_layers, num_cells=cfg.critic_units)
+
+        self.model_loss = DreamerV3ModelLoss(
+            parts.world_model,
+            lambda_kl=1.0,
+            lambda_reco=cfg.lambda_reco,
+            lambda_reward=cfg.lambda_reward,
+            lambda_continue=cfg.lambda_continue,
+            kl_mode="separate",
+            lambda_dynamic=cfg.lambda_dynamic,
+            lambda_representation=cfg.lambda_representation,
+            unimix=cfg.unimix,
+            continue_target_scale=cfg.discount,
+            free_bits=cfg.free_bits,
+            reco_loss="l2",
+            reco_symlog=True,
+            reward_two_hot=True,
+            num_reward_bins=cfg.num_bins,
+            global_average=False,
+            # The replay value loss trains the representation too (DreamerV3Loss requires it).
+            detach_output=False,
+        )
+        self.model_loss.set_keys(pixels=cfg.observation_key, reco_pixels="reco_observation")
+        self.actor_loss = DreamerV3ActorLoss(
+            self.actor,
+            self.critic,
+            self.imagination_env,
+            continuation_model=self.continuation,
+            imagination_horizon=cfg.imagination_horizon,
+            discount_loss=True,
+            entropy_bonus=cfg.entropy_bonus,
+            use_reinforce=cfg.use_reinforce,
+            return_normalization=True,
+            return_normalization_rate=cfg.return_norm_rate,
+            return_normalization_quantiles=(cfg.return_norm_low_quantile, cfg.return_norm_high_quantile),
+            return_normalization_min_scale=cfg.return_norm_min_scale,
+        )
+        # gamma = 1: the discount lives in the continuation probabilities (module docstring).
+        self.actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=cfg.lmbda)
+        self.value_loss = DreamerV3ValueLoss(
+            self.critic,
+            value_loss="two_hot",
+            discount_loss=True,
+            num_value_bins=cfg.num_bins,
+            actor_loss=self.actor_loss,
+            slow_critic_regularization=cfg.slow_critic_regularization,
+        )
+        self.loss = DreamerV3Loss(
+            self.model_loss,
+            self.actor_loss,
+            self.value_loss,
+            replay_value_loss_weight=cfg.replay_value_loss_weight,
+            continuation_horizon=1.0 / (1.0 - cfg.discount),
+            lmbda=cfg.lmbda,
+        )
+        self.loss.to(self.device)  # the losses' two-hot bins and return statistics
+        self.target_updater = SoftUpdate(self.value_loss, tau=cfg.slow_critic_tau)
+
+        model_params = list(parts.world_model.parameters())
+        actor_params = list(self.actor.parameters())
+        critic_params = self._critic_parameters()
+        grouped = {id(p) for p in model_params + actor_params + critic_params}
+        owned = {id(p) for p in self.loss.parameters()}
+        if len(grouped) != len(model_params) + len(actor_params) + len(critic_params) or grouped != owned:
+            raise RuntimeError("DreamerV3 parameter groups must partition the loss parameters exactly once")
+        self.optimizer = DreamerV3Optimizer(
+            [
+                {"params": model_params, "lr": cfg.model_lr},
+                {"params": actor_params, "lr": cfg.actor_lr},
+                {"params": critic_params, "lr": cfg.critic_lr},
+            ],
+            agc=cfg.agc,
+            eps=cfg.optimizer_eps,
+            warmup_steps=cfg.lr_warmup_steps,
+        )
+        self.stepper = DreamerV3OptimizationStepper(
+            self.loss,
+            self.optimizer,
+            self.target_updater,
+            compile_train_step=cfg.compile_train_step,
+            cudagraph=cfg.cudagraph,
+            rssm_scan_unroll=cfg.rssm_scan_unroll if cfg.compile_train_step else None,
+            mixed_precision=cfg.mixed_precision,
+        )
+        self._needs_warmup = bool(cfg.compile_train_step or cfg.cudagraph)
+
+        policy = self._acting_policy()
+        self._collect_policy = _ExplorationPolicy(policy, ExplorationType.RANDOM)
+        self._eval_policy = _ExplorationPolicy(policy, ExplorationType.DETERMINISTIC)
+
+    def _critic_parameters(self) -> list[torch.nn.Parameter]:
+        # After convert_to_functional the online critic's weights live in value_loss.value_model_params (with the
+        # two-hot bins as a buffer); the slow critic's copy is a buffer set, never a Parameter.
+        return [p for p in self.value_loss.value_model_params.values(True, True) if isinstance(p, torch.nn.Parameter)]
+
+    # ------------------------------------------------------------------------------------------------ acting
+    def _acting_policy(self) -> TensorDictSequential:
+        obs_key = self.cfg.observation_key
+        return TensorDictSequential(
+            TensorDictModule(symlog, [obs_key], ["symlog_observation"]),
+            TensorDictModule(self.parts.encoder, ["symlog_observation"], ["encoded_latents"]),
+            # belief_t = GRU(state_{t-1}, belief_{t-1}, action_{t-1}), state_t ~ posterior(belief_t, embedding_t);
+            # zeroed per robot where is_init (an episode starts).
+            RSSMStateEstimatorV3(self.parts.prior, self.parts.posterior),
+            self.actor,
+            TensorDictModule(_carry, ["state", "belief", "action"],
+                             [("next", "state"), ("next", "belief"), ("next", "previous_action")]),
+        )
+
+    @property
+    def collect_policy(self) -> TensorDictModuleBase:
+        return self._collect_policy
+
+    @property
+    def eval_policy(self) -> TensorDictModuleBase:
+        return self._eval_policy
+
+    def env_transforms(self) -> list[Transform]:
+        return [
+            InitTracker(),
+            TensorDictPrimer(
+                random=False,
+                default_value=0.0,
+                expand_specs=True,  # unbatched specs, expanded to the env's [N]
+                state=Unbounded(self.sizes.state_dim),
+                belief=Unbounded(self.sizes.deter),
+                previous_action=Unbounded(self.action_dim),
+            ),
+        ]
+
+    # ------------------------------------------------------------------------------------------------ replay
+    def make_replay_buffer(self) -> SequenceReplayBuffer:
+        cfg = self.cfg
+        return SequenceReplayBuffer(
+            keys=stored_keys(cfg.observation_key),
+            storage=LazyTensorStorage(cfg.replay_capacity, ndim=2),
+            sampler=SliceSampler(slice_len=cfg.seq_len, end_key=STREAM_END_KEY, traj_key=None, init_key=None,
+                                 strict_length=True),
+            dim_extend=1,
+            batch_size=cfg.batch_size * cfg.seq_len,
+        )
+
+    # ------------------------------------------------------------------------------------------------ learning
+    def _prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        cfg = self.cfg
+        if batch.ndim == 1:
+            batch = batch.reshape(-1, cfg.seq_len)
+        if batch.ndim != 2:
+            raise ValueError(f"expected a [batch, seq_len] replay sample, got batch_size {tuple(batch.batch_size)}")
+        sample = batch.select(*stored_keys(cfg.observation_key)).to(self.device)
+        is_init = sample.get("is_init").clone()
+        is_init[:, 0] = True  # every slice starts from the zero state (no stored latents)
+        sample.set("is_init", is_init)
+        b, t = sample.batch_size
+        sample.set("state", torch.zeros(b, t, self.sizes.state_dim, device=self.device))
+        sample.set("belief", torch.zeros(b, t, self.sizes.deter, device=self.device))
+        return sample
+
+    def update(self, batch: TensorDictBase) -> Mapping[str, float]:
+        sample = self._prepare(batch)
+        if self._needs_warmup:
+            self.stepper.warmup(sample)
+            self._needs_warmup = False
+        metrics = self.stepper.step(None, sample)
+        self.num_updates += 1
+        out = {key: float(value) for key, value in metrics.items() if value.numel() == 1}
+        out["loss_total"] = sum(v for k, v in out.items() if k.startswith("loss_"))
+        return out
+
+    # ------------------------------------------------------------------------------------------------ state
+    def _fingerprint(self) -> dict[str, Any]:
+        return {"obs_dim": self.obs_dim, "action_dim": self.action_dim, **dataclasses.asdict(self.sizes),
+                "actor": [self.cfg.actor_layers, self.cfg.actor_units],
+                "critic": [self.cfg.critic_layers, self.cfg.critic_units]}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, slow critic, return-normalisation statistics (all in ``loss``), optimiser and counters."""
+        return {
+            "algorithm": "dreamerv3",
+            "fingerprint": self._fingerprint(),
+            "loss": self.loss.state_dict(),
+            "stepper": self.stepper.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if not isinstance(state, Mapping) or state.get("algorithm") != "dreamerv3":
+            found = state.get("algorithm") if isinstance(state, Mapping) else type(state).__name__
+            raise ValueError(f"not a DreamerV3 state dict (algorithm={found!r})")
+        mine, theirs = self._fingerprint(), dict(state.get("fingerprint", {}))
+        diff = {k: (theirs.get(k), v) for k, v in mine.items() if theirs.get(k) != v}
+        if diff:
+            raise ValueError("DreamerV3 checkpoint does not match this model, (checkpoint, current): "
+                             + ", ".join(f"{k}={a}->{b}" for k, (a, b) in diff.items()))
+        try:
+            self.loss.load_state_dict(state["loss"], strict=True)
+            self.stepper.load_state_dict(state["stepper"])
+        except (RuntimeError, KeyError, ValueError) as err:
+            raise ValueError(f"DreamerV3 checkpoint could not be loaded: {err}") from err
+        self.num_updates = int(state["num_updates"])
+
+    def num_parameters(self) -> dict[str, int]:
+        """Trainable parameters per part; ``critic`` is the online critic (the slow critic is a non-trainable
+        copy, excluded)."""
+        def count(*modules: torch.nn.Module) -> int:
+            return sum(p.numel() for m in modules for p in m.parameters() if p.requires_grad)
+
+        parts = self.parts
+        counts = {
+            "encoder": count(parts.encoder),
+            "rssm": count(parts.prior, parts.posterior),
+            "decoder": count(parts.decoder),
+            "heads": count(parts.reward_net, parts.continuation_net),
+            "actor": count(self.actor),
+            "critic": sum(p.numel() for p in self._critic_parameters()),
+        }
+        return {"total": sum(counts.values()), **counts}
+
+
+def build_dreamerv3(cfg: DreamerV3Config | Mapping | DictConfig, env: EnvBase, device: torch.device | str = "cpu"
+                    ) -> DreamerV3:
+    """The platform builder: shapes from ``env``'s specs (observation width, unbatched action spec, robots)."""
+    cfg = coerce_config(cfg)
+    obs_spec = env.observation_spec.get(cfg.observation_key, None) if hasattr(env, "observation_spec") else None
+    if obs_spec is None:
+        raise ValueError(f"algo.observation_key={cfg.observation_key!r} is not in the env's observation spec "
+                         f"(keys: {list(env.observation_spec.keys(True, True))})")
+    num_robots = int(env.batch_size.numel()) if len(env.batch_size) else 1
+    return DreamerV3(cfg, obs_dim=obs_spec.shape[-1], action_spec=env.action_spec_unbatched, num_robots=num_robots,
+                     device=device)

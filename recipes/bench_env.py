@@ -1,0 +1,297 @@
+"""Benchmark the navigation env's backends: robot-steps per second through the full TorchRL step, plus the time of
+the simulator's LIDAR scan and motion alone.
+
+    python -m tb3nav.recipes.bench_env [--quick] [--out results/bench_env.json] [--backends pybullet,tensor]
+
+Writes a JSON list of records, one per (backend, motion, stage, beams, robots[, processes]), each with
+``robot_steps_per_s`` (N robots × env steps / wall time of ``step_and_maybe_reset`` with random actions),
+``scan_ms`` / ``motion_ms`` / ``clearance_ms`` (one call of the simulator's ``scan()`` / ``advance()`` /
+``clearance()``), ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per
+step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine
+reads slower). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``;
+kinematic 360 beams at N = 32 also over two processes (a TorchRL ``ParallelEnv`` of two batched envs of N/2 robots:
+PyBullet holds the GIL, so a second core needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
+N up to 4096 on stages 4 and 6. Each measurement runs for a time budget (``--min-time``, at least ``--min-steps``
+steps, at most ``--max-time``), so the full grid takes a few minutes and ``--quick`` well under one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import functools
+import importlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv, make_env
+
+#: The study's ROS 2 + Gazebo loop: one robot, 0.15 s per step (shared/notes/performance.md).
+GAZEBO_STEPS_PER_S = 6.67
+CONTROL_PERIOD = 0.15
+
+
+def _versions() -> dict:
+    out = {"python": sys.version.split()[0], "torch": torch.__version__}
+    for name in ("torchrl", "tensordict", "pybullet", "numpy"):
+        try:
+            mod = importlib.import_module(name)
+            out[name] = getattr(mod, "__version__", None) or _pybullet_version(mod)
+        except Exception:  # noqa: BLE001 - a missing package just has no version
+            out[name] = None
+    return out
+
+
+def _pybullet_version(mod) -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version(mod.__name__)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def _timed_loop(fn, min_time: float, min_steps: int, max_time: float) -> tuple[int, float, float]:
+    """Call ``fn`` until ``min_time`` s and ``min_steps`` calls have passed (stopping at ``max_time`` s, after at least
+    two calls); return (calls, wall seconds, CPU seconds of this process). On a shared machine the CPU time is the
+    better estimate of what the code costs; the wall time is what a user gets."""
+    count, start, cpu_start = 0, time.perf_counter(), time.process_time()
+    while True:
+        fn()
+        count += 1
+        elapsed = time.perf_counter() - start
+        if (elapsed >= min_time and count >= min_steps) or (elapsed >= max_time and count >= 2):
+            return count, elapsed, time.process_time() - cpu_start
+
+
+def _env_rate(env, min_time: float, min_steps: int, max_time: float) -> tuple[float, int, float]:
+    """Robot-steps per wall second and per CPU second of ``step_and_maybe_reset`` with random actions (uniform over
+    the action spec), and the number of steps measured."""
+    td = env.reset()
+    state = {"td": td}
+
+    def one_step():
+        t = state["td"]
+        t["action"] = env.action_spec.rand()
+        _, state["td"] = env.step_and_maybe_reset(t)
+
+    for _ in range(3):  # warm-up: first-call allocations, lazy imports
+        one_step()
+    steps, elapsed, cpu = _timed_loop(one_step, min_time, min_steps, max_time)
+    robots = math.prod(env.batch_size)
+    return robots * steps / elapsed, steps, robots * steps / max(cpu, 1e-9)
+
+
+def _sim_ms(sim, num_robots: int, min_time: float, min_steps: int, max_time: float) -> dict:
+    """Milliseconds per call of the simulator's scan / advance / clearance, timed directly."""
+    gen = torch.Generator().manual_seed(0)
+    linear = torch.rand(num_robots, generator=gen, dtype=torch.float64) * 0.22
+    angular = (torch.rand(num_robots, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+    out = {}
+    budget = (min_time / 2, max(min_steps // 2, 2), max_time / 2)
+
+    def step():
+        sim.advance(linear, angular, CONTROL_PERIOD)
+
+    def step_and_clearance():  # a backend may cache clearance() until the next advance(): time it after one
+        sim.advance(linear, angular, CONTROL_PERIOD)
+        sim.clearance()
+
+    for name, fn in (("scan", sim.scan), ("motion", step), ("motion_clearance", step_and_clearance)):
+        n, t, cpu = _timed_loop(fn, *budget)
+        out[f"{name}_ms"] = 1e3 * t / n
+        out[f"{name}_cpu_ms"] = 1e3 * cpu / n
+    out["clearance_ms"] = max(out.pop("motion_clearance_ms") - out["motion_ms"], 0.0)
+    out["clearance_cpu_ms"] = max(out.pop("motion_clearance_cpu_ms") - out["motion_cpu_ms"], 0.0)
+    return out
+
+
+def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_rate, sim_ms, common) -> dict:
+    rec = {
+        "backend": backend,
+        "motion": motion,
+        "stage": stage,
+        "beams": beams,
+        "robots": robots,
+        "processes": processes,
+        "robot_steps_per_s": round(rate, 1),
+        "env_steps_per_s": round(rate / robots, 2),
+        "steps_measured": steps,
+        "robot_steps_per_cpu_s": None if cpu_rate is None else round(cpu_rate, 1),
+        **{k: None if sim_ms is None else round(sim_ms[k], 4)
+           for k in ("scan_ms", "motion_ms", "clearance_ms", "scan_cpu_ms", "motion_cpu_ms", "clearance_cpu_ms")},
+        "vs_gazebo": round(rate / GAZEBO_STEPS_PER_S, 1),
+        "gazebo_steps_per_s": GAZEBO_STEPS_PER_S,
+        "load_avg_1min": round(os.getloadavg()[0], 2),
+        "timestamp": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    rec.update(common)
+    return rec
+
+
+def bench_single(backend, motion, stage, beams, robots, budget, common) -> dict:
+    cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
+                       ray_threads=common["ray_threads"])
+    env = TurtleBot3NavEnv(cfg, seed=0)
+    try:
+        rate, steps, cpu_rate = _env_rate(env, *budget)
+        sim_ms = _sim_ms(env.sim, robots, *budget)
+    finally:
+        env.close()
+    return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
+                   {**common, "mode": "single"})
+
+
+def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """Two worker processes (TorchRL ``ParallelEnv``), each a batched env of ``robots // 2`` robots. Each worker casts
+    its rays serially (``ray_threads=1``): with one process per core a ray worker thread would only compete."""
+    from torchrl.envs import ParallelEnv
+
+    cfg = NavEnvConfig(stage=stage, num_robots=robots // 2, beams=beams, backend=backend, motion=motion,
+                       ray_threads=1)
+    fns = [functools.partial(make_env, cfg, seed) for seed in (0, 1)]  # picklable for the spawned workers
+    env = ParallelEnv(2, fns, num_threads=1, num_sub_threads=1)
+    try:
+        rate, steps, _ = _env_rate(env, *budget)  # the workers' CPU time is not this process's
+    finally:
+        env.close()
+    return _record(backend, motion, stage, beams, robots, 2, rate, steps, None, None,
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "parallel_env"})
+
+
+def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, queue) -> None:
+    torch.set_num_threads(1)
+    env = TurtleBot3NavEnv(cfg, seed=seed)
+    try:
+        td = env.reset()
+        for _ in range(3):
+            td["action"] = env.action_spec.rand()
+            _, td = env.step_and_maybe_reset(td)
+        while time.time() < start_at:  # both workers measure over the same wall-clock window
+            time.sleep(0.001)
+        state = {"td": td}
+
+        def one_step():
+            t = state["td"]
+            t["action"] = env.action_spec.rand()
+            _, state["td"] = env.step_and_maybe_reset(t)
+
+        steps, elapsed, cpu = _timed_loop(one_step, *budget)
+        queue.put((cfg.num_robots * steps, elapsed, cpu, steps))
+    finally:
+        env.close()
+
+
+def bench_two_raw_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """Two plain worker processes, each stepping its own batched env of ``robots // 2`` robots over the same
+    wall-clock window; the rate is the sum of theirs (no TorchRL ``ParallelEnv`` plumbing in between)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    cfg = NavEnvConfig(stage=stage, num_robots=robots // 2, beams=beams, backend=backend, motion=motion,
+                       ray_threads=1)
+    queue = ctx.Queue()
+    start_at = time.time() + 8.0  # time for both to spawn, import and build their worlds
+    workers = [ctx.Process(target=_raw_worker, args=(cfg, seed, budget, start_at, queue)) for seed in (0, 1)]
+    for w in workers:
+        w.start()
+    results = [queue.get(timeout=120) for _ in workers]
+    for w in workers:
+        w.join(timeout=30)
+    rate = sum(r[0] / r[1] for r in results)
+    cpu_rate = sum(r[0] / max(r[2], 1e-9) for r in results)
+    steps = min(r[3] for r in results)
+    return _record(backend, motion, stage, beams, robots, 2, rate, steps, cpu_rate, None,
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "raw_processes"})
+
+
+def grid(quick: bool, backends: list[str]) -> list[tuple]:
+    """(function, backend, motion, stage, beams, robots) of every measurement."""
+    jobs = []
+    if "pybullet" in backends:
+        robots = (32,) if quick else (1, 8, 32, 128)
+        for motion in ("kinematic", "dynamic"):
+            for beams in (10, 360):
+                for n in robots:
+                    jobs.append((bench_single, "pybullet", motion, "4", beams, n))
+        jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
+        jobs.append((bench_two_raw_processes, "pybullet", "kinematic", "4", 360, 32))
+    if "tensor" in backends:
+        robots = (32, 1024) if quick else (1, 8, 32, 128, 512, 1024, 4096)
+        stages = ("4",) if quick else ("4", "6")
+        for stage in stages:
+            for beams in (10, 360):
+                for n in robots:
+                    jobs.append((bench_single, "tensor", "kinematic", stage, beams, n))
+    return jobs
+
+
+def _available(backend: str) -> bool:
+    module = {"pybullet": "tb3nav.envs.pybullet_sim", "tensor": "tb3nav.envs.tensor_sim"}.get(backend)
+    if module is None:
+        raise ValueError(f"--backends: {backend!r} is not one of 'pybullet', 'tensor'")
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        return False
+    return True
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(prog="python -m tb3nav.recipes.bench_env", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a tiny grid (N = 32; tensor 32 and 1024) for smoke runs")
+    parser.add_argument("--out", default="results/bench_env.json", help="where to write the JSON list of records")
+    parser.add_argument("--backends", default="pybullet,tensor", help="comma-separated: pybullet, tensor")
+    parser.add_argument("--min-time", type=float, default=None, help="seconds per measurement (default 1.0; quick 0.3)")
+    parser.add_argument("--min-steps", type=int, default=20, help="at least this many steps per measurement")
+    parser.add_argument("--max-time", type=float, default=4.0, help="stop a slow measurement after this (>= 2 steps)")
+    parser.add_argument("--ray-threads", type=int, default=0, help="rayTestBatch numThreads (0: all cores)")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch intra-op threads of this process")
+    args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.torch_threads)
+    min_time = args.min_time if args.min_time is not None else (0.3 if args.quick else 1.0)
+    budget = (min_time, args.min_steps, max(args.max_time, min_time))
+    asked = [b.strip() for b in args.backends.split(",") if b.strip()]
+    backends = [b for b in asked if _available(b)]
+    skipped = sorted(set(asked) - set(backends))
+    common = {
+        "ray_threads": args.ray_threads,
+        "threads": args.ray_threads,
+        "torch_threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "quick": args.quick,
+        **{f"{k}_version": v for k, v in _versions().items()},
+    }
+
+    records = []
+    header = f"{'backend':9} {'motion':9} {'st':>2} {'beams':>5} {'N':>5} {'proc':>4} {'robot-steps/s':>13} " \
+             f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5}"
+    print(header, flush=True)
+    for fn, backend, motion, stage, beams, robots in grid(args.quick, backends):
+        rec = fn(backend, motion, stage, beams, robots, budget, common)
+        records.append(rec)
+        scan = "-" if rec["scan_ms"] is None else f"{rec['scan_ms']:.3f}"
+        mot = "-" if rec["motion_ms"] is None else f"{rec['motion_ms']:.3f}"
+        cpu = "-" if rec["robot_steps_per_cpu_s"] is None else f"{rec['robot_steps_per_cpu_s']:,.0f}"
+        print(f"{backend:9} {motion:9} {stage:>2} {beams:>5} {robots:>5} {rec['processes']:>4} "
+              f"{rec['robot_steps_per_s']:>13,.0f} {cpu:>10} {scan:>8} {mot:>9} {rec['vs_gazebo']:>9,.0f} "
+              f"{rec['load_avg_1min']:>5}", flush=True)
+    if skipped:
+        print(f"skipped backends that do not import: {', '.join(skipped)}", flush=True)
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(records, indent=1) + "\n")
+    print(f"wrote {len(records)} records to {out}", flush=True)
+    return records
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,76 @@
+"""Evaluate a checkpoint's deterministic policy on N episodes (100 by default).
+
+    python -m tb3nav.recipes.evaluate checkpoint=runs/sac/stage1-beams10-seed0/best.pt
+    tb3nav-evaluate checkpoint=.../last.pt episodes=200 num_robots=16 gif=true
+    tb3nav-evaluate checkpoint=.../best.pt +env.stage=2            # another stage, same policy
+
+Writes ``evaluate_<checkpoint>.csv`` (outcome and length of each episode) and ``.json`` (success, collision and
+timeout rates, mean steps of successful episodes) next to the checkpoint (``out=...`` to change), and prints the
+summary as JSON.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+from tb3nav.platform.loop import evaluate_checkpoint
+
+
+@dataclass
+class EvaluateConfig:
+    """Options of ``tb3nav-evaluate``.
+
+    Attributes:
+        checkpoint: path of a ``last.pt`` / ``best.pt`` written by ``tb3nav-train``.
+        episodes: completed episodes to count (split evenly over the robots; see tb3nav.platform.evaluation).
+        num_robots: robots of the evaluation env (``None``: as in training).
+        seed: env seed (``None``: the training run's evaluation seed).
+        env: env options replacing the training ones (``+env.stage=2``).
+        device: device of the policy.
+        out: output path stem (``None``: ``<checkpoint dir>/evaluate_<checkpoint name>``).
+        gif: also save a GIF of the first ``gif_frames`` frames (robot 0's view).
+    """
+
+    checkpoint: str = MISSING
+    episodes: int = 100
+    num_robots: Optional[int] = None
+    seed: Optional[int] = None
+    env: dict[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
+    out: Optional[str] = None
+    gif: bool = False
+    gif_frames: int = 300
+
+
+ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
+
+
+@hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="evaluate")
+def _evaluate(cfg: DictConfig) -> None:
+    summary = evaluate_checkpoint(
+        cfg.checkpoint,
+        episodes=cfg.episodes,
+        num_robots=cfg.num_robots,
+        seed=cfg.seed,
+        env_overrides=OmegaConf.to_container(cfg.env),
+        device=cfg.device,
+        out=cfg.out,
+        gif=cfg.gif,
+        gif_frames=cfg.gif_frames,
+    )
+    print(json.dumps(summary, indent=1))
+
+
+def main() -> None:
+    """Console entry point (``tb3nav-evaluate``)."""
+    _evaluate()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""Train one algorithm on the navigation env through the shared loop (:func:`tb3nav.platform.loop.train`).
+
+    python -m tb3nav.recipes.train algo=sac env=stage1 env.beams=10 seed=0
+    tb3nav-train algo=dreamerv3_small env=stage1 env.beams=360
+    python -m tb3nav.recipes.train algo=td3 experiment=debug            # a whole run in seconds
+    python -m tb3nav.recipes.train algo=sac experiment=paper            # the study code's 0.1 m/s, 0.2 rad/s
+
+The run directory is ``runs/<algo>/stage<k>-beams<b>-seed<s>`` (``run_dir=...`` to change it); running the same
+command again resumes it from its last checkpoint. ``--cfg job`` prints the composed config.
+"""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+from tb3nav.platform.config import register_configs
+from tb3nav.platform.loop import train
+
+
+@hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="config")
+def _train(cfg: DictConfig) -> None:
+    train(cfg)
+
+
+def main() -> None:
+    """Console entry point (``tb3nav-train``)."""
+    register_configs()
+    _train()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""The config tree: composes for every group option, typed schemas, clear errors naming fields and choices."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf import OmegaConf
+
+from conftest import LINEAR_STEERING_CFG, compose_config
+from tb3nav.platform.config import (
+    apply_algo_preset,
+    config_hash,
+    import_algorithm_modules,
+    resolve_callable,
+    validate_config,
+)
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+@pytest.mark.parametrize("stage", [p.stem for p in sorted((CONF / "env").glob("stage*.yaml"))])
+def test_every_stage_file_sets_its_stage(stage):
+    cfg = compose_config([f"env={stage}"])
+    assert f"stage{cfg.env.stage}" == stage
+    assert OmegaConf.get_type(cfg.env).__name__ == "NavEnvConfig"
+
+
+def test_debug_experiment_shrinks_and_selects_the_debug_preset():
+    cfg = compose_config(["experiment=debug"])
+    assert cfg.train.algo_preset == "debug" and cfg.train.total_env_steps <= 1024
+    assert cfg.env.num_robots <= 8 and cfg.train.eval_episodes <= 8
+    assert cfg.run_dir.startswith("runs/debug/")
+
+
+def test_paper_experiment_sets_the_study_codes_speeds():
+    cfg = compose_config(["experiment=paper"])
+    assert (cfg.env.max_linear_velocity, cfg.env.max_angular_velocity) == (0.1, 0.2)
+
+
+def test_run_dir_names_algo_stage_beams_seed():
+    cfg = compose_config(["algo=sac", "env=stage3", "env.beams=360", "seed=7"])
+    assert cfg.run_dir == "runs/sac/stage3-beams360-seed7"
+
+
+def test_unknown_algo_or_env_lists_the_choices():
+    with pytest.raises(MissingConfigException) as error:
+        compose_config(["algo=nope"])
+    assert "sac" in str(error.value) and "nope" in str(error.value)
+    with pytest.raises(MissingConfigException) as error:
+        compose_config(["env=stage9"])
+    assert "stage1" in str(error.value)
+
+
+def test_wrong_field_or_type_names_the_field():
+    with pytest.raises(ConfigCompositionException) as error:
+        compose_config(["env.bemas=10"])
+    assert "bemas" in repr(error.value.__cause__) or "bemas" in str(error.value)
+    with pytest.raises(ConfigCompositionException) as error:
+        compose_config(["train.total_env_steps=many"])
+    assert "total_env_steps" in str(error.value.__cause__)
+    with pytest.raises(ConfigCompositionException):
+        compose_config(["algo=sac", "algo.no_such_field=1"])
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [
+        ("train.device=tpu", "train.device"),
+        ("train.frames_per_batch=0", "train.frames_per_batch"),
+        ("train.eval_episodes=0", "train.eval_episodes"),
+        ("logger.wandb_mode=sometimes", "logger.wandb_mode"),
+        ("train.checkpoint_every=-1", "train.checkpoint_every"),
+    ],
+)
+def test_bad_values_are_value_errors_naming_the_field(override, field):
+    cfg = compose_config([override], algo=LINEAR_STEERING_CFG)
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        validate_config(cfg)
+
+
+def test_algo_preset_merges_and_unknown_preset_lists_choices():
+    cfg = compose_config(["train.algo_preset=debug"], algo=LINEAR_STEERING_CFG)
+    assert apply_algo_preset(cfg).algo.batch_size == LINEAR_STEERING_CFG["presets"]["debug"]["batch_size"]
+    cfg = compose_config(["train.algo_preset=huge"], algo=LINEAR_STEERING_CFG)
+    with pytest.raises(ValueError, match=r"huge.*choices: \['debug'\]"):
+        apply_algo_preset(cfg)
+
+
+def test_builder_path_errors_name_the_field():
+    with pytest.raises(ValueError, match="algo.builder"):
+        resolve_callable("no_colon_here")
+    with pytest.raises(ValueError, match="has no attribute 'nothing'"):
+        resolve_callable("tb3nav.platform.config:nothing")
+
+
+def test_missing_algorithm_module_is_skipped_but_a_broken_one_raises(tmp_path, monkeypatch):
+    assert import_algorithm_modules(["tb3nav.modules.does_not_exist"]) == []
+    (tmp_path / "broken_algo_module.py").write_text("import a_package_that_is_not_installed\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ModuleNotFoundError, match="a_package_that_is_not_installed"):
+        import_algorithm_modules(["broken_algo_module"])
+
+
+def test_config_hash_ignores_budget_and_logging_but_not_hyperparameters():
+    base = OmegaConf.to_container(compose_config([], algo=LINEAR_STEERING_CFG), resolve=True)
+    longer = OmegaConf.to_container(
+        compose_config(["train.total_env_steps=7", "logger=files", "run_dir=elsewhere"], algo=LINEAR_STEERING_CFG),
+        resolve=True,
+    )
+    other = OmegaConf.to_container(compose_config(["env.beams=360"], algo=LINEAR_STEERING_CFG), resolve=True)
+    assert config_hash(base) == config_hash(longer) != config_hash(other)

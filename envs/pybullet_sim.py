@@ -310,13 +310,17 @@ class PyBulletSimulator(NavSimulator):
         # --- static geometry: one triangle mesh shared by all copies (placed at each copy's offset)
         verts, tris = [], []
         planar_boxes, circles = [], []
+        # Nothing is ever stepped in kinematic mode, so stage 6's free walls stay at rest there and join the static
+        # mesh (exact faces, no Bullet box margin: ~1.7 mm head-on and ~3 cm grazing error on box primitives).
+        free_walls_movable = self.motion == "dynamic"
         for b in stage.boxes:
-            if not b.static:
+            if not b.static and free_walls_movable:
                 continue
-            v, t = _prism_triangles(b.corners(), *b.z_range, first=len(verts))
+            z_range = b.z_range if b.static else (_rest_z_center(b) - b.size[2] / 2, _rest_z_center(b) + b.size[2] / 2)
+            v, t = _prism_triangles(b.corners(), *z_range, first=len(verts))
             verts += v
             tris += t
-            if b.z_range[0] <= self._scan_z <= b.z_range[1]:
+            if z_range[0] <= self._scan_z <= z_range[1]:
                 planar_boxes.append((b.center[0], b.center[1], b.size[0] / 2, b.size[1] / 2, b.yaw))
         for c in stage.cylinders:
             rv = _polygon_radius(c.radius, CYLINDER_SIDES)
@@ -330,11 +334,6 @@ class PyBulletSimulator(NavSimulator):
             tris += t
             if c.z_range[0] <= self._scan_z <= c.z_range[1]:
                 circles.append((c.center[0], c.center[1], c.radius))
-        if self.motion == "kinematic":
-            # Nothing is ever stepped in kinematic mode: the free walls stay at rest and count as static here.
-            planar_boxes += [
-                (b.center[0], b.center[1], b.size[0] / 2, b.size[1] / 2, b.yaw) for b in self.stage.dynamic_boxes
-            ]
         self._static_boxes = np.asarray(planar_boxes, dtype=np.float64).reshape(-1, 5)
         self._static_segments = _segments_of(self._static_boxes)
         self._circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
@@ -360,7 +359,7 @@ class PyBulletSimulator(NavSimulator):
             self._grounds.append(body)
 
         # --- stage 6's free walls: one body each per copy
-        self._free_walls = list(stage.dynamic_boxes)
+        self._free_walls = list(stage.dynamic_boxes) if free_walls_movable else []
         self._free_rest = [
             (b.center[0], b.center[1], _rest_z_center(b), _yaw_quaternion(b.yaw)) for b in self._free_walls
         ]

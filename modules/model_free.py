@@ -104,21 +104,15 @@ TRANSITION_KEYS = (
 
 # --------------------------------------------------------------------------------------------------- configs
 @dataclass
-class SACConfig(AlgoConfig):
-    """SAC hyperparameters (defaults: the study's).
+class OffPolicyConfig(AlgoConfig):
+    """Fields shared by the off-policy actor-critics (SAC, TD3, DDPG), with the study's common values.
 
     Attributes:
-        actor_hidden / critic_hidden: hidden layer widths (ReLU).
-        actor_lr / critic_lr / alpha_lr: Adam learning rates (the study: 3e-4 / 3e-4; alpha as in Haarnoja 2018b).
-        gamma: discount. tau: Polyak factor of the target critics (the study: 0.001).
-        batch_size / replay_size: sampled minibatch size and replay capacity (transitions).
-        reward_scale: rewards are multiplied by this in the update (Haarnoja et al. 2018a, sec. 5.2; the study: 2).
-            SACLoss has no such option, so ``update`` scales ``("next", "reward")`` of its copy of the batch;
-            the replay buffer and all logged returns stay unscaled.
-        alpha_init: initial temperature; ``fixed_alpha`` freezes it. target_entropy: ``None`` = ``-|A|``
-            (Haarnoja 2018b), else the given value.
-        actor_scale_lb: lower bound of the pre-tanh Normal's scale (TorchRL's SAC recipe uses 0.1).
-        num_critics: Q networks (clipped double-Q with 2). loss_function: critic regression loss.
+        actor_hidden / critic_hidden: hidden layer widths (ReLU; the study: 400, 300).
+        gamma: discount (the study: 0.99).
+        batch_size / replay_size: sampled minibatch size and replay capacity in transitions (the study: 128, 100,000).
+        num_critics: Q networks (2: clipped double-Q; DDPG: 1).
+        loss_function: critic regression loss.
         prefill_steps: env steps of uniformly random actions before the first update. 1,000 is about 8 minibatches
             of 128, so the first updates do not replay a handful of transitions many times; with 8 robots that is
             125 steps each, under one 300-step episode, so learning starts early in a ~100k-step run (TD3's
@@ -126,26 +120,43 @@ class SACConfig(AlgoConfig):
         updates_per_env_step: gradient updates per env step (UTD ratio).
     """
 
-    name: str = "sac"
-    builder: str = "tb3nav.modules.model_free:build_sac"
     actor_hidden: list[int] = field(default_factory=lambda: [400, 300])
     critic_hidden: list[int] = field(default_factory=lambda: [400, 300])
+    gamma: float = 0.99
+    batch_size: int = 128
+    replay_size: int = 100_000
+    num_critics: int = 2
+    loss_function: str = "l2"
+    prefill_steps: int = 1_000
+    updates_per_env_step: float = 1.0
+
+
+@dataclass
+class SACConfig(OffPolicyConfig):
+    """SAC hyperparameters (defaults: the study's); shared fields in :class:`OffPolicyConfig`.
+
+    Attributes:
+        actor_lr / critic_lr / alpha_lr: Adam learning rates (the study: 3e-4 / 3e-4; alpha as in Haarnoja 2018b).
+        tau: Polyak factor of the target critics (the study: 0.001).
+        reward_scale: rewards are multiplied by this in the update (Haarnoja et al. 2018a, sec. 5.2; the study: 2).
+            SACLoss has no such option, so ``update`` scales ``("next", "reward")`` of its copy of the batch;
+            the replay buffer and all logged returns stay unscaled.
+        alpha_init: initial temperature; ``fixed_alpha`` freezes it. target_entropy: ``None`` = ``-|A|``
+            (Haarnoja 2018b), else the given value.
+        actor_scale_lb: lower bound of the pre-tanh Normal's scale (TorchRL's SAC recipe uses 0.1).
+    """
+
+    name: str = "sac"
+    builder: str = "tb3nav.modules.model_free:build_sac"
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
-    gamma: float = 0.99
     tau: float = 0.001
-    batch_size: int = 128
-    replay_size: int = 100_000
     reward_scale: float = 2.0
     alpha_init: float = 1.0
     fixed_alpha: bool = False
     target_entropy: float | None = None
     actor_scale_lb: float = 0.1
-    num_critics: int = 2
-    loss_function: str = "l2"
-    prefill_steps: int = 1_000
-    updates_per_env_step: float = 1.0
 
 
 @dataclass
@@ -171,39 +182,27 @@ class ExplorationConfig:
 
 
 @dataclass
-class TD3Config(AlgoConfig):
+class TD3Config(OffPolicyConfig):
     """TD3 hyperparameters (defaults: the study's TD3); DDPG is this schema with DDPG options (``ddpg.yaml``).
+    Shared fields in :class:`OffPolicyConfig` (``num_critics``: 2 = clipped double-Q for TD3, 1 for DDPG).
 
     Attributes:
-        actor_hidden / critic_hidden: hidden layer widths (ReLU).
         actor_lr / critic_lr: Adam learning rates (TD3 1e-3 / 1e-3; DDPG 1e-4 / 1e-3).
-        gamma: discount. tau: Polyak factor of the target actor and critics (TD3 0.005, DDPG 0.001).
-        batch_size / replay_size: minibatch size and replay capacity (transitions).
-        num_critics: 2 = clipped double-Q (TD3), 1 = DDPG.
+        tau: Polyak factor of the target actor and critics (TD3 0.005, DDPG 0.001).
         policy_noise / noise_clip: target-policy smoothing noise std and clip (TD3 0.2 / 0.5; DDPG 0 / 0).
         actor_delay: critic updates per actor + target update (TD3 2; DDPG 1).
         exploration: collection noise (TD3: Gaussian 0.1; DDPG: OU).
-        loss_function: critic regression loss. prefill_steps / updates_per_env_step: as in :class:`SACConfig`.
     """
 
     name: str = "td3"
     builder: str = "tb3nav.modules.model_free:build_td3"
-    actor_hidden: list[int] = field(default_factory=lambda: [400, 300])
-    critic_hidden: list[int] = field(default_factory=lambda: [400, 300])
     actor_lr: float = 1e-3
     critic_lr: float = 1e-3
-    gamma: float = 0.99
     tau: float = 0.005
-    batch_size: int = 128
-    replay_size: int = 100_000
-    num_critics: int = 2
     policy_noise: float = 0.2
     noise_clip: float = 0.5
     actor_delay: int = 2
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
-    loss_function: str = "l2"
-    prefill_steps: int = 1_000
-    updates_per_env_step: float = 1.0
 
 
 register_algo_schema("sac", SACConfig)

@@ -77,6 +77,18 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+
+def _invocation() -> str:
+    """The command line that started this process, as a user would type it again (``python -m <module> ...`` for a
+    module run, the script's name otherwise)."""
+    if not sys.argv:
+        return ""
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    if spec is not None and spec.name:
+        return shlex.join(["python", "-m", spec.name.removesuffix(".__main__"), *sys.argv[1:]])
+    return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
 #: The evaluation env's seed is ``seed + EVAL_SEED_OFFSET``: its own goal stream, the same at every evaluation.
 EVAL_SEED_OFFSET = 1_000_003
 
@@ -338,7 +350,7 @@ def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: Metr
         state.best_success_rate = summary["success_rate"]
         _save_checkpoint(run, state, "best.pt")
     if final:
-        command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
+        command = _invocation()
         result.write(run.run_dir / "eval", extra={**extra, "command": command})
     return summary
 

@@ -11,7 +11,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from tb3nav.platform.evaluation import evaluate_policy, robot_quotas, save_gif
+from tb3nav.envs.render import save_gif
+from tb3nav.platform.evaluation import evaluate_policy, robot_quotas
 from tb3nav.platform.loop import finish_env_stack, make_env_stack
 from tb3nav.platform.algorithm import Algorithm
 

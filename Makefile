@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all bench-env demo agreement clean-venv
+.PHONY: install train test test-all bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ test-all: $(STAMP)
 ## Env throughput benchmark -> results/bench_env.json
 bench-env: $(STAMP)
 	$(PY) -m tb3nav.recipes.bench_env $(ARGS)
+
+## Learner speed (updates/s, replayed transitions/s) -> results/bench_learner.json
+bench-learner: $(STAMP)
+	$(PY) -m tb3nav.recipes.bench_learner $(ARGS)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json
 agreement: $(STAMP)

@@ -53,6 +53,7 @@ def bench_one(
             updates += 1
         seconds = time.perf_counter() - start
         params = algo.num_parameters().get("total")
+        sizes = {key: cfg.algo[key] for key in ("batch_size", "seq_len") if key in cfg.algo}
     finally:
         env.close()
     per_update = int(batch.numel())
@@ -67,6 +68,7 @@ def bench_one(
         "s_per_update": round(seconds / updates, 5),
         "updates_per_s": round(updates / seconds, 3),
         "batch_shape": list(batch.shape),
+        **sizes,
         "transitions_per_update": per_update,
         "replayed_transitions_per_s": round(per_update * updates / seconds, 1),
         "trainable_parameters": params,

@@ -28,9 +28,8 @@ def test_bench_learner_writes_records(tmp_path):
     for r in records:
         assert r["updates"] >= 1 and r["updates_per_s"] > 0 and r["transitions_per_update"] > 0
     td3, dreamer = records
-    assert len(td3["batch_shape"]) == 1  # transitions
-    assert len(dreamer["batch_shape"]) == 2  # sequences: [batch, seq_len]
-    assert dreamer["transitions_per_update"] == dreamer["batch_shape"][0] * dreamer["batch_shape"][1]
+    assert td3["transitions_per_update"] == td3["batch_size"]  # single transitions
+    assert dreamer["transitions_per_update"] == dreamer["batch_size"] * dreamer["seq_len"]  # sequences
 
 
 def test_demo_writes_a_picture_per_stage_and_a_gif(tmp_path):

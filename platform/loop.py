@@ -29,11 +29,13 @@ the same ratio.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import random
 import secrets
 import shlex
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -355,6 +357,20 @@ def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: Metr
     return summary
 
 
+def _finish_resumed_run(run: Run, eval_env: TransformedEnv, state: LoopState, logger: MetricLogger) -> None:
+    """A run resumed at (or past) its budget, e.g. stopped right after its last checkpoint or restarted with a
+    smaller ``train.total_env_steps``, still gets its final ``eval.json``: the periodic evaluation of this very step
+    when there is one (no second row for the same step in the metrics), a fresh evaluation otherwise."""
+    periodic = run.run_dir / "eval" / f"step{state.env_steps:09d}"
+    if state.last_eval_step == state.env_steps and periodic.with_suffix(".json").exists():
+        record = json.loads(periodic.with_suffix(".json").read_text())
+        record["command"] = _invocation()
+        (run.run_dir / "eval.json").write_text(json.dumps(record, indent=1))
+        shutil.copyfile(periodic.with_suffix(".csv"), run.run_dir / "eval.csv")
+    else:
+        _evaluate(run, eval_env, state, logger, final=True)
+
+
 def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) -> dict[str, Any]:
     """Run (or resume) the training run described by ``cfg``; returns the loop's final state as a dict
     (``env_steps``, ``updates``, ``episodes``, ``last_eval``, ...).
@@ -460,6 +476,8 @@ def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) ->
             state.elapsed_s += tick - evaluated
             if progress is not None:
                 progress.update(state.env_steps - progress.n)
+        if eval_env is not None and cfg.train.final_eval and not (run.run_dir / "eval.json").exists():
+            _finish_resumed_run(run, eval_env, state, logger)
     finally:
         if collector is not None:
             collector.shutdown(close_env=False)

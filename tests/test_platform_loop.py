@@ -158,3 +158,23 @@ def test_linear_steering_learns_to_reach_goals(tmp_path, linear_cfg):
          "train.eval_episodes=8", "train.eval_every=0", algo_extra={"updates_per_env_step": 0.0})
     untrained = json.loads((tmp_path / "untrained" / "eval.json").read_text())
     assert trained["success_rate"] >= 0.75 > untrained["success_rate"], (trained, untrained)
+
+
+def test_a_run_stopped_at_its_budget_before_the_final_evaluation_still_gets_it(tmp_path, linear_cfg):
+    _run(tmp_path, linear_cfg, "train.total_env_steps=512")
+    final = json.loads((tmp_path / "eval.json").read_text())
+    rows = read_jsonl(tmp_path / "metrics.jsonl")
+    # As if killed after the last checkpoint but before eval.json was written: the restart writes it from the
+    # periodic evaluation of that same step, without a second metrics row for it.
+    (tmp_path / "eval.json").unlink()
+    (tmp_path / "eval.csv").unlink()
+    _run(tmp_path, linear_cfg, "train.total_env_steps=512")
+    again = json.loads((tmp_path / "eval.json").read_text())
+    assert {k: v for k, v in again.items() if k != "command"} == {k: v for k, v in final.items() if k != "command"}
+    assert (tmp_path / "eval.csv").is_file()
+    assert read_jsonl(tmp_path / "metrics.jsonl") == rows
+    # Restarted with a smaller budget than its checkpoint: a fresh final evaluation at the checkpoint's step.
+    (tmp_path / "eval.json").unlink()
+    (tmp_path / "eval" / "step000000512.json").unlink()
+    _run(tmp_path, linear_cfg, "train.total_env_steps=300")
+    assert json.loads((tmp_path / "eval.json").read_text())["env_steps"] == 512

@@ -83,7 +83,7 @@ STREAM_END_KEY = ("collector", "stream_end")
 
 
 @dataclass
-class DreamerV3Config(AlgoConfig):
+class DreamerV3Config(AlgoConfig, WorldModelSizes):
     """DreamerV3 hyperparameters; the defaults are the study's preset (``conf/algo/dreamerv3.yaml`` repeats them).
 
     World model (see :class:`tb3nav.modules.world_model.WorldModelSizes`): ``deter``, ``hidden``, ``stoch`` x
@@ -108,24 +108,7 @@ class DreamerV3Config(AlgoConfig):
     name: str = "dreamerv3"
     builder: str = "tb3nav.modules.dreamer:build_dreamerv3"
     observation_key: str = "observation"
-    # world model
-    deter: int = 256
-    hidden: int = 256
-    stoch: int = 16
-    classes: int = 16
-    num_blocks: int = 8
-    dynamics_layers: int = 1
-    prior_layers: int = 2
-    posterior_layers: int = 1
-    encoder_layers: int = 5
-    encoder_units: int = 512
-    decoder_layers: int = 5
-    decoder_units: int = 512
-    head_layers: int = 2
-    head_units: int = 256
-    num_bins: int = 255
-    unimix: float = 0.01
-    norm_eps: float = 1e-4
+    # world model sizes: inherited from WorldModelSizes
     # actor-critic
     actor_layers: int = 2
     actor_units: int = 256

@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
+@dataclass
 class WorldModelSizes:
     """Sizes of the world model (names follow ``danijar/dreamerv3`` ``configs.yaml``).
 

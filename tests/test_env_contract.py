@@ -246,3 +246,18 @@ def test_torchrl_gymenv_wraps_the_registration():
     td = env.rollout(3)
     assert td["next", "observation"].shape[-1] == 14
     env.close()
+
+
+def test_real_time_mode_paces_steps_to_the_control_period():
+    import time
+
+    env = make("tensor", stage="1", num_robots=2, real_time=True)
+    td = env.reset()
+    still = torch.zeros(2, 2)
+    start = time.perf_counter()
+    for _ in range(4):
+        td = env.step(td.set("action", still))["next"]
+    elapsed = time.perf_counter() - start
+    # The first step starts the clock; the next three each wait for the 0.15 s period (6.67 Hz, the study's loop).
+    assert 3 * 0.15 - 0.01 <= elapsed < 4 * 0.15 + 0.2
+    env.close()

@@ -18,11 +18,11 @@ import torch
 from gymnasium import spaces
 from tensordict import TensorDict
 
+from tb3nav.envs import GYM_IDS
 from tb3nav.envs.nav_env import INFO_KEYS, OBSERVATION_KEYS, TurtleBot3NavEnv
 
 __all__ = ["TB3NavGymEnv", "register_envs", "GYM_IDS"]
 
-GYM_IDS = tuple(f"tb3nav/Stage{k}-v0" for k in range(1, 7))
 
 
 def _box(spec) -> spaces.Box:

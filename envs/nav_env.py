@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -376,9 +376,7 @@ class TurtleBot3NavEnv(EnvBase):
             polar = self._goal_polar(start, self._goals[ids])
             lidar, goal, prev = self._normalise(self._ranges[ids], polar, self._prev_action[ids])
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        if last_obs is None or k == n:
-            if k != n:  # pragma: no cover - first reset always covers all robots
-                raise RuntimeError("first reset must reset every robot")
+        if last_obs is None or k == n:  # the first reset always covers every robot (ids above)
             out = self._pack(lidar, goal, prev, {key: false.clone() for key in INFO_KEYS})
         else:
             out = last_obs.clone()
@@ -487,9 +485,6 @@ class TurtleBot3NavEnv(EnvBase):
             goal_radius=self.task.goal_radius,
             size=size,
         )
-
-    def config_dict(self) -> dict[str, Any]:
-        return asdict(self.config)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         sim = getattr(self, "sim", None)

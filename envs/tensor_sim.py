@@ -10,7 +10,7 @@ with tensor algebra instead of a physics engine:
   cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
   the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
   directions fixed in the robot frame, every cross product of every (robot, edge, beam) comes out of one
-  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots, and the hit test is folded into adds and clamps
+  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (contiguous coefficient-major blocks), and the hit test is folded into adds and clamps
   (see :func:`_nearest_hits_impl`). Only *front* faces are kept (``A x B < 0``: the origin lies outside the
   face's line), which halves the work and gives the issue's rule: a ray whose start point lies inside an obstacle
   does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a surface nearer than that is invisible)
@@ -180,6 +180,9 @@ class TensorSimulator(NavSimulator):
         if chunk_elements is None and device.type != "cpu":  # a GPU wants few, big launches
             chunk_elements = GPU_CHUNK_ELEMENTS
         self.chunk_elements = chunk_elements  # None: CPU_CHUNK_ELEMENTS per intra-op thread, decided per call
+        #: sort robots by their candidate count and cut each chunk's lists to its longest (see _scan_rows): free on a
+        #: CPU, a host synchronisation on a GPU, so on by default only on CPU (same results either way).
+        self.trim_candidate_lists = device.type == "cpu"
         f = self.facts
         self.range_min = float(f.lidar_range_min)
         self.range_max = float(f.lidar_range_max)
@@ -260,6 +263,7 @@ class TensorSimulator(NavSimulator):
         pad_edge = torch.tensor([[_FAR, _FAR, _FAR, _FAR]], dtype=f64)  # A x B = 0: never a front face
         pad_box = torch.tensor([[_FAR, _FAR, 1.0, 0.0, 0.0, 0.0]], dtype=f64)
         self._edges = torch.cat([edges, pad_edge]).to(dev)
+        self._edge_columns = self._edges.T.contiguous()  # [4, S + 1]: gathers give contiguous [4, n, K] blocks
         self._boxes = torch.cat([box_rows, pad_box]).to(dev)
         self._cylinders = cyl.to(dev)
         self._footprint = footprint.to(dev)
@@ -380,60 +384,71 @@ class TensorSimulator(NavSimulator):
         cell = fx.clamp(0, gx - 1).to(torch.long) * gy + fy.clamp(0, gy - 1).to(torch.long)
         return torch.where(inside, cell, torch.full_like(cell, gx * gy))
 
-    def _nearest_hits_by_count(self, stacked: torch.Tensor, counts: torch.Tensor, chunk: int) -> torch.Tensor:
-        """CPU only: robots sorted by their cell's number of candidate edges, each chunk cut to its longest list.
-
-        The lists hold their edges first and the padding last, so dropping the tail of a chunk's lists drops only
-        padding. Most cells list far fewer edges than the worst one (stage 6: 17.7 on average inside the arena,
-        33 at most), and on a CPU reading the counts costs nothing; on a GPU it would synchronise, so the GPU path
-        keeps the fixed width.
-        """
-        n, beams = stacked.shape[1], self._cross_rhs.shape[1]
-        sorted_counts, order = torch.sort(counts, descending=True, stable=True)
-        sorted_counts = sorted_counts.tolist()
-        best = torch.empty(n, beams, dtype=stacked.dtype, device=stacked.device)
-        i = 0
-        while i < n:
-            width = max(sorted_counts[i], 1)
-            rows = max(1, chunk // (width * beams))
-            ids = order[i : i + rows]
-            best[ids] = _nearest_hits_impl(stacked[:, ids, :width], self._hit_rhs)
-            i += rows
-        return best
-
     def _scan_rows(self, poses: torch.Tensor) -> torch.Tensor:
-        """Ranges ``[n, B]`` for the robots at ``poses`` ``[n, 3]``."""
+        """Ranges ``[n, B]`` for the robots at ``poses`` ``[n, 3]``.
+
+        Every per-(robot, edge) quantity lives in a contiguous ``[n, K]`` block (coefficient-major layout): the
+        earlier interleaved ``[n, K, 2]`` / ``[n, K, 3]`` layout made each of these elementwise ops strided and cost
+        5-8x more, which dominated the scan at 10 beams (measured, N = 4096). On CPU the robots are first sorted by
+        their cell's number of candidate edges (the lists hold their edges first and the padding last), so that every
+        chunk is a slice of rows cut to its own longest list: most cells list far fewer edges than the worst one
+        (stage 6: 17.7 on average inside the arena, 33 at most), and reading the counts costs nothing there. On a GPU
+        that would synchronise, so the GPU path keeps the fixed width and no sort.
+        """
         dt = self.ray_dtype
         ox, oy, c, s = self._lidar_origins(poses)
         cells = self._cells(ox, oy)
-        cand = self._edges[self._ray_candidates[cells]]  # [n, K, 4] float64
-        n, k = cand.shape[0], cand.shape[1]
+        n, beams = poses.shape[0], self._cross_rhs.shape[1]
+        order = None
+        if self.trim_candidate_lists:
+            counts, order = torch.sort(self._ray_counts[cells], descending=True, stable=True)
+            widths = counts.clamp_min(1).tolist()
+            cells, ox, oy, c, s = cells[order], ox[order], oy[order], c[order], s[order]
+            idx = self._ray_candidates[cells, : widths[0]]  # [n, K]: the longest list is the first
+        else:
+            idx = self._ray_candidates[cells]
+        k = idx.shape[1]
+        # [4, n, K] float64: x0, y0, x1, y1. One 1-D index_select per column: 5x faster than advanced indexing or
+        # index_select along dim 1 of the [4, S] table (measured, N = 4096).
+        flat, cols = idx.reshape(-1), torch.empty(4, n, k, dtype=torch.float64, device=c.device)
+        for column, out in zip(self._edge_columns, cols.view(4, -1)):
+            torch.index_select(column, 0, flat, out=out)
         # endpoints relative to the LIDAR origin, rotated into the robot frame, cross products and weights in
         # float64 (float32 here costs up to 1e-5 m on long walls, measured); only the [n, K, B] work in ray_dtype.
-        origin = torch.stack([ox, oy], -1)
-        rel = cand.view(n, k, 2, 2) - origin[:, None, None, :]  # [n, K, endpoint, xy]
-        cr, sr = c[:, None, None], s[:, None, None]
-        rel_x, rel_y = rel[..., 0], rel[..., 1]
-        ends = torch.stack([cr * rel_x + sr * rel_y, cr * rel_y - sr * rel_x], -1)  # [n, K, endpoint, xy]
-        a, b = ends[:, :, 0], ends[:, :, 1]  # [n, K, 2]
-        a_cross_b = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]  # < 0: the origin is outside: a front face
+        rel_x = cols[0::2] - ox[:, None]  # [2, n, K]: endpoint A, endpoint B
+        rel_y = cols[1::2] - oy[:, None]
+        cn, sn = c[:, None], s[:, None]
+        end_x = torch.addcmul(cn * rel_x, sn, rel_y)
+        end_y = torch.addcmul(cn * rel_y, sn, rel_x, value=-1.0)
+        a_cross_b = end_x[0] * end_y[1] - end_y[0] * end_x[1]  # < 0: the origin is outside: a front face
         # 1 / range = d x (A - B) / -(A x B) for a hit; weight 0 removes back faces and the padding rows.
         weight = (-1.0 / a_cross_b.clamp(max=-1e-300)).mul_(a_cross_b < 0)
-        stacked = torch.zeros(4, n, k, 3, dtype=dt, device=a.device)  # filled in place: cat/stack cost 3x more
-        stacked[0, ..., :2] = (a - b).mul_(weight[..., None])  # the chord; copies round to ray_dtype
-        stacked[1, ..., :2] = a
-        stacked[2, ..., :2] = b.neg()
-        torch.neg(stacked[0, ..., :2], out=stacked[3, ..., :2])
-        stacked[3, ..., 2] = 1.0 / self.range_min
+        # [coefficient, quantity, n, K]; quantities (chord, 0), (A, 0), (-B, 0), (-chord, 1/range_min) with
+        # chord = (A - B) * weight: see _nearest_hits_impl. The copies round to ray_dtype.
+        stacked = torch.empty(3, 4, n, k, dtype=dt, device=c.device)
+        stacked[0, 0] = (end_x[0] - end_x[1]).mul_(weight)
+        stacked[1, 0] = (end_y[0] - end_y[1]).mul_(weight)
+        stacked[0, 1] = end_x[0]
+        stacked[1, 1] = end_y[0]
+        stacked[0, 2] = end_x[1].neg_()
+        stacked[1, 2] = end_y[1].neg_()
+        torch.neg(stacked[:2, 0], out=stacked[:2, 3])
+        stacked[2, :3] = 0.0
+        stacked[2, 3] = 1.0 / self.range_min
         chunk = self.chunk_elements
-        beams = self._cross_rhs.shape[1]
         if chunk is None:  # CPU default, scaled by the intra-op threads that share each chunk
             chunk = CPU_CHUNK_ELEMENTS * max(1, torch.get_num_threads())
-        if self.device.type != "cpu":  # fixed shapes: no host synchronisation
+        if order is not None:
+            best = torch.empty(n, beams, dtype=dt, device=c.device)
+            i = 0
+            while i < n:
+                width = widths[i]
+                rows = max(1, chunk // (width * beams))
+                best[i : i + rows] = _nearest_hits_impl(stacked[:, :, i : i + rows, :width], self._hit_rhs)
+                i += rows
+        else:  # fixed shapes: no host synchronisation
             rows = max(1, chunk // max(k * beams, 1))
-            best = torch.cat([_nearest_hits_impl(stacked[:, i : i + rows], self._hit_rhs) for i in range(0, n, rows)])
-        else:
-            best = self._nearest_hits_by_count(stacked, self._ray_counts[cells], chunk)
+            best = torch.cat([_nearest_hits_impl(stacked[:, :, i : i + rows], self._hit_rhs) for i in range(0, n, rows)])
         ranges = best.clamp_(min=0.0).reciprocal_()  # no hit: 1 / 0 = inf
         if self.num_cylinders:
             cyl = self._cylinders
@@ -450,13 +465,20 @@ class TensorSimulator(NavSimulator):
             bad = disc.neg_().clamp_(min=0.0).add_(torch.rsub(entry, self.range_min).clamp_(min=0.0))
             entry = entry.add_(bad, alpha=HIT_PENALTY)
             ranges = torch.minimum(ranges, entry.amin(1))
-        return ranges.clamp(max=self.range_max)
+        ranges = ranges.clamp_(max=self.range_max)
+        if order is None:
+            return ranges
+        out = torch.empty_like(ranges)
+        out[order] = ranges
+        return out
+
+
 
 
 def _nearest_hits_impl(stacked: torch.Tensor, cross_rhs: torch.Tensor) -> torch.Tensor:
     """Largest 1/range over the candidate edges for every beam: ``[n, B]``, <= 0 where nothing is hit.
 
-    ``stacked`` is ``[4, n, K, 3]`` per robot and edge: ``(chord, 0)``, ``(A, 0)``, ``(-B, 0)`` and
+    ``stacked`` is ``[3, 4, n, K]`` (coefficient, quantity, robot, edge): ``(chord, 0)``, ``(A, 0)``, ``(-B, 0)`` and
     ``(-chord, 1/range_min)`` with ``chord = (A - B) * weight``, so that one matrix product with ``cross_rhs``
     (``[3, B]``: ``-sin``, ``cos``, ``1``) gives ``1/range = d x chord``, ``d x A``, ``B x d`` and
     ``1/range_min - 1/range`` for every beam ``d``. Only that product, mul/min/clamp and adds touch the
@@ -466,8 +488,9 @@ def _nearest_hits_impl(stacked: torch.Tensor, cross_rhs: torch.Tensor) -> torch.
     is >= 0 exactly for those; adding ``HIT_PENALTY * min(margin, 0)`` leaves hits unchanged and sends every other
     pair far below zero, so the max over edges is the nearest hit.
     """
-    _, n, k, _ = stacked.shape
-    products = (stacked.reshape(-1, 3) @ cross_rhs).view(4, n, k, -1)  # one GEMM for all four
+    _, _, n, k = stacked.shape
+    # one GEMM for all four; the transposed left operand is what BLAS reads without a copy
+    products = (stacked.reshape(3, -1).T @ cross_rhs).view(4, n, k, -1)
     inv_range, margin, other_side, near_margin = products.unbind(0)
     margin = margin.mul_(other_side)
     margin = torch.minimum(margin, near_margin, out=margin).clamp_(max=0.0)

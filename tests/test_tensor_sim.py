@@ -260,6 +260,10 @@ def test_step_path_batched_like_single_robots():
         assert torch.equal(many.scan()[i], one.scan()[0])
         assert torch.equal(many.clearance()[i], one.clearance()[0])
         assert torch.equal(many.in_contact()[i], one.in_contact()[0])
+    # the GPU's fixed-width path (no sort, no trimmed lists) gives the same ranges, bit for bit
+    fixed = _sim(stage, poses, chunk_elements=5000)
+    fixed.trim_candidate_lists = False
+    assert torch.equal(fixed.scan(), many.scan())
 
 
 @pytest.mark.parametrize(

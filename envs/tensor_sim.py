@@ -10,14 +10,15 @@ with tensor algebra instead of a physics engine:
   cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
   the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
   directions fixed in the robot frame, every cross product of every (robot, edge, beam) comes out of one
-  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major
-  blocks), and the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces are kept (``A x B < 0``: the origin lies outside the
-  face's line), which halves the work and gives the issue's rule: a ray whose start point lies inside an obstacle
-  does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a surface nearer than that is invisible)
-  and a ray that meets nothing reads ``range_max``. Cylinders use the entry root of the ray-circle equation,
-  written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that it stays accurate near tangency.
-  (The PyBullet backend's triangle mesh differs in one case only: a ray starting inside an obstacle sees the inner
-  side of its far face there. That needs the LIDAR within ``range_min`` of a surface, a collision state.)
+  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major blocks), and
+  the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces are kept (``A x B < 0``:
+  the origin lies outside the face's line), which halves the work and gives the issue's rule: a ray whose
+  start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a
+  surface nearer than that is invisible) and a ray that meets nothing reads ``range_max``. Cylinders use the entry
+  root of the ray-circle equation, written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that
+  it stays accurate near tangency. (The PyBullet backend's triangle mesh differs in one case only: a ray starting
+  inside an obstacle sees the inner side of its far face there. That needs the LIDAR within ``range_min`` of a
+  surface, a collision state.)
 - **Culling**: a grid of 0.25 m cells over the arena (plus a ``range_max`` margin) lists, per cell, the edges that
   can be a front face within ``range_max`` of some point of the cell, and the boxes within reach of the robot's
   footprint or of the clearance cap. Each robot gathers its cell's fixed-size candidate lists, so the shapes never
@@ -448,7 +449,9 @@ class TensorSimulator(NavSimulator):
                 i += rows
         else:  # fixed shapes: no host synchronisation
             rows = max(1, chunk // max(k * beams, 1))
-            best = torch.cat([_nearest_hits_impl(stacked[:, :, i : i + rows], self._hit_rhs) for i in range(0, n, rows)])
+            best = torch.cat(
+                [_nearest_hits_impl(stacked[:, :, i : i + rows], self._hit_rhs) for i in range(0, n, rows)]
+            )
         ranges = best.clamp_(min=0.0).reciprocal_()  # no hit: 1 / 0 = inf
         if self.num_cylinders:
             cyl = self._cylinders

@@ -10,10 +10,10 @@ with tensor algebra instead of a physics engine:
   cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
   the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
   directions fixed in the robot frame, every cross product of every (robot, edge, beam) comes out of one
-  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major blocks), and
-  the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces are kept (``A x B < 0``:
-  the origin lies outside the face's line), which halves the work and gives the issue's rule: a ray whose
-  start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a
+  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major
+  blocks), and the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces
+  are kept (``A x B < 0``: the origin lies outside the face's line), which halves the work and gives the issue's
+  rule: a ray whose start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a
   surface nearer than that is invisible) and a ray that meets nothing reads ``range_max``. Cylinders use the entry
   root of the ray-circle equation, written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that
   it stays accurate near tangency. (The PyBullet backend's triangle mesh differs in one case only: a ray starting

@@ -447,6 +447,17 @@ class TurtleBot3NavEnv(EnvBase):
 
     # ----------------------------------------------------------------------------------------------- extras
     @property
+    def observation_slices(self) -> dict[str, slice]:
+        """Where each of :data:`OBSERVATION_KEYS` lies in ``observation`` (widths from the specs), e.g. for a loss
+        that weighs the goal apart from the scan (``algo.reco_part_weights``)."""
+        slices, start = {}, 0
+        for key in OBSERVATION_KEYS:
+            width = self.observation_spec[key].shape[-1]
+            slices[key] = slice(start, start + width)
+            start += width
+        return slices
+
+    @property
     def goals(self) -> torch.Tensor:
         """``[N, 2]`` current goals in the stage frame (float64)."""
         return self._goals.clone()

@@ -41,6 +41,7 @@ different block-GRU input layout. The gap is 0.7 %, far inside the 10 % toleranc
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -61,7 +62,7 @@ from torchrl.objectives import (
     SoftUpdate,
     ValueEstimators,
 )
-from torchrl.objectives.dreamer_v3 import symlog
+from torchrl.objectives.dreamer_v3 import categorical_kl_terms, symlog
 from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
 from tb3nav.modules.world_model import (
@@ -95,7 +96,10 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     ``entropy_bonus``, ``use_reinforce`` (REINFORCE gradients, DreamerV3's choice, or dynamics/reparameterised
     gradients through the model), ``return_norm_*`` (EMA of the 5-95 % return percentiles), ``slow_critic_*``.
     Losses: ``free_bits`` (nats), ``lambda_dynamic`` / ``lambda_representation`` (KL balancing), ``lambda_reco``,
-    ``lambda_reward``, ``lambda_continue``, ``replay_value_loss_weight``.
+    ``lambda_reward``, ``lambda_continue``, ``replay_value_loss_weight``; ``reco_part_weights`` (``{}``: plain
+    DreamerV3) adds ``weight x`` the summed squared symlog error of named parts of the observation (the env's
+    ``observation_slices``, e.g. ``{goal: 100}``) as ``loss_model_reco_<part>`` (see
+    :class:`PartWeightedModelLoss`).
     Optimiser (``DreamerV3Optimizer``: LaProp + AGC): ``model_lr``, ``actor_lr``, ``critic_lr``, ``agc``,
     ``optimizer_eps``, ``lr_warmup_steps``.
     Replay: ``batch_size`` x ``seq_len`` per update, ``train_ratio`` (replayed steps per env step),
@@ -132,6 +136,7 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     lambda_dynamic: float = 1.0
     lambda_representation: float = 0.1
     lambda_reco: float = 1.0
+    reco_part_weights: dict[str, float] = field(default_factory=dict)
     lambda_reward: float = 1.0
     lambda_continue: float = 1.0
     replay_value_loss_weight: float = 0.3
@@ -186,6 +191,9 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
         for name in ("model_lr", "actor_lr", "critic_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        for part, weight in dict(self.reco_part_weights).items():
+            if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not 0.0 <= float(weight) < math.inf:
+                raise ValueError(f"algo.reco_part_weights.{part} must be a finite number >= 0, got {weight!r}")
         return self
 
 
@@ -257,6 +265,33 @@ def _carry(state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor):
     return state, belief, action
 
 
+class PartWeightedModelLoss(DreamerV3ModelLoss):
+    """TorchRL's :class:`DreamerV3ModelLoss` plus extra reconstruction weight on named parts of the observation.
+
+    DreamerV3 sums the squared symlog error over every observed value, so a part's share of the decoder loss is its
+    width times its variance. In the navigation task the 360-beam scan (scaled to [0, 1], variance ~2e-3 per beam in
+    symlog space) outweighs the two goal values, and with the KL already under its free bits the latent had no
+    reason to keep the goal: ``tb3nav-probe`` measured a goal-angle R^2 of 0.03 (lidar 0.51, KL 0.71 nats) after
+    1,220 updates of ``dreamerv3_small`` at 360 beams, against 0.72 at 10 beams. ``part_weights`` maps a name to
+    ``(slice of the observation, weight)``; each adds ``loss_model_reco_<name>`` = weight x the per-step sum of that
+    part's squared symlog error, averaged over batch and time like ``loss_model_reco``. Everything else is the parent.
+    """
+
+    def __init__(self, *args, part_weights: Mapping[str, tuple[slice, float]] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.part_weights = {name: (part, float(weight)) for name, (part, weight) in (part_weights or {}).items()}
+
+    def forward(self, tensordict: TensorDictBase):
+        losses, tensordict = super().forward(tensordict)
+        if self.part_weights:
+            target = symlog(tensordict.get(("next", self.tensor_keys.pixels)))
+            prediction = symlog(tensordict.get(("next", self.tensor_keys.reco_pixels)))
+            for name, (part, weight) in self.part_weights.items():
+                error = (target[..., part] - prediction[..., part]).pow(2).sum(-1).mean()
+                losses.set(f"loss_model_reco_{name}", (weight * error).unsqueeze(-1))
+        return losses, tensordict
+
+
 class DreamerV3(Algorithm):
     """DreamerV3 on a batched env with a flat observation and a bounded continuous action.
 
@@ -266,6 +301,8 @@ class DreamerV3(Algorithm):
         action_spec: the env's *unbatched* ``Bounded`` action spec.
         num_robots: batch size of the env (for the prefill floor).
         device: where networks and updates live (replay stays on the CPU).
+        observation_slices: named parts of the observation (``TurtleBot3NavEnv.observation_slices``), needed only
+            by ``cfg.reco_part_weights``.
 
     Acting keys (policies read ``observation``, ``is_init``, ``state``, ``belief``, ``previous_action``; write
     ``symlog_observation``, ``encoded_latents``, ``state``, ``belief`` (the posterior of the current observation),
@@ -273,7 +310,7 @@ class DreamerV3(Algorithm):
     """
 
     def __init__(self, cfg: DreamerV3Config, *, obs_dim: int, action_spec: Bounded, num_robots: int = 1,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", observation_slices: Mapping[str, slice] | None = None):
         cfg = coerce_config(cfg)
         if not isinstance(action_spec, Bounded) or action_spec.ndim != 1:
             raise ValueError(f"DreamerV3 needs an unbatched 1-D Bounded action spec, got {action_spec}")
@@ -295,8 +332,15 @@ class DreamerV3(Algorithm):
                                      min_std=cfg.policy_min_std, max_std=cfg.policy_max_std)
             self.critic = build_critic(sizes, depth=cfg.critic_layers, num_cells=cfg.critic_units)
 
-        self.model_loss = DreamerV3ModelLoss(
+        part_weights = {}
+        for part, weight in dict(cfg.reco_part_weights).items():
+            if not observation_slices or part not in observation_slices:
+                known = ", ".join(map(repr, observation_slices or {})) or "none (the env has no observation_slices)"
+                raise ValueError(f"algo.reco_part_weights: {part!r} is not a part of the observation; known: {known}")
+            part_weights[part] = (observation_slices[part], weight)
+        self.model_loss = PartWeightedModelLoss(
             parts.world_model,
+            part_weights=part_weights,
             lambda_kl=1.0,
             lambda_reco=cfg.lambda_reco,
             lambda_reward=cfg.lambda_reward,
@@ -462,6 +506,42 @@ class DreamerV3(Algorithm):
         out["loss_total"] = sum(v for k, v in out.items() if k.startswith("loss_"))
         return out
 
+    # ------------------------------------------------------------------------------------------------ diagnostics
+    @torch.no_grad()
+    def probe_world_model(self, sequences: TensorDictBase, parts: Mapping[str, slice]) -> dict[str, Any]:
+        """How much of each part of the observation the world model's latent keeps.
+
+        ``sequences`` are ``[B, T]`` real transitions (an ``env.rollout`` with ``action``, ``is_init`` and
+        ``("next", observation_key)``); ``parts`` name slices of the observation's last dim (for the navigation env:
+        ``lidar``, ``goal distance``, ``goal angle``, ``prev_action``). Runs the world model's posterior over the
+        sequences (from the zero state, as in training) and returns, per part, the R^2 of the decoder's
+        reconstruction in symlog space (1: kept exactly; 0: no better than the part's mean) and the posterior-prior KL
+        in nats per step (summed over the categoricals, before free bits). A KL near ``free_bits`` with R^2 near 0 for
+        the goal is a world model that has not learnt where the goal is (the actor, which sees only the latent,
+        cannot steer to it).
+        """
+        self.parts.world_model.eval()
+        try:
+            out = self.parts.world_model(self._prepare(sequences))
+        finally:
+            self.parts.world_model.train()
+        target, reco = out["next", "symlog_observation"], out["next", "reco_symlog_observation"]
+        width = target.shape[-1]
+        report: dict[str, Any] = {"steps": int(target.shape[0] * target.shape[1])}
+        for name, part in parts.items():
+            if not isinstance(part, slice) or len(range(width)[part]) == 0:
+                raise ValueError(f"parts[{name!r}]: must be a non-empty slice of the observation's {width} values")
+            t, r = target[..., part], reco[..., part]
+            variance = float(t.var())
+            mse = float((r - t).pow(2).mean())
+            report[name] = {"r2": 1.0 - mse / variance if variance > 0 else float("nan"), "mse": mse,
+                            "variance": variance}
+        kl, _ = categorical_kl_terms(out["next", "posterior_logits"], out["next", "prior_logits"], free_nats=0.0,
+                                     unimix=self.cfg.unimix)
+        report["kl_nats"] = float(kl)
+        report["free_bits"] = float(self.cfg.free_bits)
+        return report
+
     # ------------------------------------------------------------------------------------------------ state
     def _fingerprint(self) -> dict[str, Any]:
         return {"obs_dim": self.obs_dim, "action_dim": self.action_dim, **dataclasses.asdict(self.sizes),
@@ -522,4 +602,4 @@ def build_dreamerv3(cfg: DreamerV3Config | Mapping | DictConfig, env: EnvBase, d
                          f"(keys: {list(env.observation_spec.keys(True, True))})")
     num_robots = int(env.batch_size.numel()) if len(env.batch_size) else 1
     return DreamerV3(cfg, obs_dim=obs_spec.shape[-1], action_spec=env.action_spec_unbatched, num_robots=num_robots,
-                     device=device)
+                     device=device, observation_slices=getattr(env, "observation_slices", None))

@@ -68,6 +68,8 @@ from tb3nav.platform.metrics import MetricLogger, start_wandb
 __all__ = [
     "train",
     "evaluate_checkpoint",
+    "restore_checkpoint",
+    "RestoredRun",
     "build_run",
     "make_env_stack",
     "resolve_device",
@@ -526,6 +528,52 @@ def _typed_algo_config(algo_cfg: DictConfig) -> DictConfig:
     return OmegaConf.merge(OmegaConf.structured(schema), algo_cfg)
 
 
+@dataclass
+class RestoredRun:
+    """What :func:`restore_checkpoint` rebuilds: the checkpoint's contents, its (resolved) config, a fresh env stack
+    with the algorithm's transforms, the algorithm with the saved weights, and the env seed used."""
+
+    state: dict[str, Any]
+    cfg: DictConfig
+    env: TransformedEnv
+    algo: Algorithm
+    seed: int
+
+
+def restore_checkpoint(
+    checkpoint: str | Path,
+    *,
+    num_robots: int | None = None,
+    seed: int | None = None,
+    env_overrides: Mapping[str, Any] | None = None,
+    device: str = "cpu",
+) -> RestoredRun:
+    """Rebuild the env and the algorithm of a checkpoint written by :func:`train` and load its weights.
+
+    ``env_overrides`` change the training env's options; ``seed`` defaults to the training seed +
+    :data:`EVAL_SEED_OFFSET`. A checkpoint that does not fit the algorithm its config names raises
+    :class:`CheckpointError`. The caller closes ``env``.
+    """
+    path = Path(checkpoint)
+    state = load_checkpoint(path)
+    cfg = OmegaConf.create(state["config"])
+    if env_overrides:
+        cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
+    seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
+    torch_device = resolve_device(device)
+    seed_everything(seed)
+    env = make_env_stack(cfg.env, seed=seed, num_robots=num_robots)
+    algo = resolve_callable(cfg.algo.builder)(_typed_algo_config(cfg.algo), env, torch_device)
+    finish_env_stack(env, algo)
+    try:
+        algo.load_state_dict(state["algorithm"])
+        env.transform.load_state_dict(state["env_transforms"])
+    except Exception as error:
+        env.close()
+        raise CheckpointError(f"checkpoint {str(path)!r} does not fit its algorithm: {error}") from error
+    return RestoredRun(state, cfg, env, algo, seed)
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     *,
@@ -546,21 +594,8 @@ def evaluate_checkpoint(
     periodic evaluation used). Returns the summary plus ``checkpoint``, ``env_steps`` and the output paths.
     """
     path = Path(checkpoint)
-    state = load_checkpoint(path)
-    cfg = OmegaConf.create(state["config"])
-    if env_overrides:
-        cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
-    seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
-    torch_device = resolve_device(device)
-    seed_everything(seed)
-    env = make_env_stack(cfg.env, seed=seed, num_robots=num_robots)
-    algo = resolve_callable(cfg.algo.builder)(_typed_algo_config(cfg.algo), env, torch_device)
-    finish_env_stack(env, algo)
-    try:
-        algo.load_state_dict(state["algorithm"])
-        env.transform.load_state_dict(state["env_transforms"])
-    except Exception as error:
-        raise CheckpointError(f"checkpoint {str(path)!r} does not fit its algorithm: {error}") from error
+    restored = restore_checkpoint(path, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
+    state, cfg, env, algo, seed = restored.state, restored.cfg, restored.env, restored.algo, restored.seed
     frames: list[np.ndarray] | None = [] if gif else None
     try:
         result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames)

@@ -440,3 +440,56 @@ def test_bad_config_values_name_the_field():
         make_algo(cudagraph=True)
     with pytest.raises(ValueError, match="observation_key"):
         build_dreamerv3(debug_config(observation_key="pixels"), TinyNavEnv())
+
+
+# ------------------------------------------------------------------------------------- part-weighted reconstruction
+def test_reco_part_weights_add_exactly_the_weighted_part_error(fixed_batch):
+    """loss_model_reco_<part> = weight x the per-step summed squared symlog error of that slice; {} adds nothing;
+    the other terms are the parent's, unchanged."""
+    from torchrl.objectives.dreamer_v3 import symlog
+
+    slices = {"lidar": slice(0, 10), "goal": slice(10, 12), "prev_action": slice(12, 14)}
+    torch.manual_seed(0)
+    plain = DreamerV3(debug_config(), obs_dim=14, action_spec=TinyNavEnv(2).action_spec_unbatched, num_robots=4,
+                      observation_slices=slices)
+    torch.manual_seed(0)
+    weighted = DreamerV3(debug_config(reco_part_weights={"goal": 7.0}), obs_dim=14,
+                         action_spec=TinyNavEnv(2).action_spec_unbatched, num_robots=4, observation_slices=slices)
+    sample = plain._prepare(fixed_batch)
+    torch.manual_seed(1)
+    base, _ = plain.model_loss(sample.clone())
+    torch.manual_seed(1)
+    losses, out = weighted.model_loss(weighted._prepare(fixed_batch))
+    assert "loss_model_reco_goal" not in base.keys() and "loss_model_reco_goal" in losses.keys()
+    for key in base.keys():
+        torch.testing.assert_close(losses[key], base[key])
+    target = symlog(out["next", "observation"])[..., 10:12]
+    prediction = symlog(out["next", "reco_observation"])[..., 10:12]
+    expected = 7.0 * (target - prediction).pow(2).sum(-1).mean()
+    torch.testing.assert_close(losses["loss_model_reco_goal"], expected.unsqueeze(-1))
+    # it is part of what the optimiser minimises
+    assert "loss_model_reco_goal" in weighted.update(fixed_batch)
+
+
+def test_reco_part_weights_name_unknown_parts_and_bad_weights():
+    with pytest.raises(ValueError, match="reco_part_weights: 'goal' is not a part.*none"):
+        DreamerV3(debug_config(reco_part_weights={"goal": 1.0}), obs_dim=14,
+                  action_spec=TinyNavEnv(2).action_spec_unbatched)
+    with pytest.raises(ValueError, match="'gaol' is not a part.*'lidar', 'goal'"):
+        DreamerV3(debug_config(reco_part_weights={"gaol": 1.0}), obs_dim=14,
+                  action_spec=TinyNavEnv(2).action_spec_unbatched,
+                  observation_slices={"lidar": slice(0, 10), "goal": slice(10, 12)})
+    for weight in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="algo.reco_part_weights.goal must be a finite number >= 0"):
+            debug_config(reco_part_weights={"goal": weight})
+
+
+def test_the_nav_env_names_its_observation_parts():
+    from tb3nav.envs.nav_env import NavEnvConfig, make_env
+
+    env = make_env(NavEnvConfig(stage="1", num_robots=2, beams=10, backend="tensor"), seed=0)
+    td = env.reset()
+    for key, part in env.observation_slices.items():
+        assert torch.equal(td["observation"][..., part], td[key])
+    algo = build_dreamerv3(debug_config(reco_part_weights={"goal": 3.0}), env)
+    assert algo.model_loss.part_weights == {"goal": (slice(10, 12), 3.0)}

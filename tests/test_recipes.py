@@ -145,3 +145,20 @@ def test_every_algo_is_deterministic_and_resumes(tmp_path, algo):
     steps = lambda rows: [r["train/env_steps"] for r in rows]  # noqa: E731
     assert steps(resumed) == steps(first)
     assert load_checkpoint(tmp_path / "cut" / "last.pt")["loop"]["env_steps"] == 512
+
+
+def test_probe_cli_reports_what_the_world_model_keeps(tmp_path_factory, tmp_path):
+    run_dir, _ = _debug_run("dreamerv3", tmp_path_factory)
+    out = _run([PY, "-m", "tb3nav.recipes.probe_world_model", f"checkpoint={run_dir / 'last.pt'}", "steps=12",
+                "num_robots=3", f"out={tmp_path / 'probe.json'}"])
+    report = json.loads(out.stdout[out.stdout.index("{"):])
+    assert report["steps"] == 36 and report["env_steps"] == load_checkpoint(run_dir / "last.pt")["loop"]["env_steps"]
+    for part in ("lidar", "goal_distance", "goal_angle", "prev_action"):
+        assert report[part]["r2"] <= 1.0 and report[part]["variance"] >= 0.0
+    assert report["kl_nats"] >= 0.0
+    assert json.loads((tmp_path / "probe.json").read_text())["kl_nats"] == report["kl_nats"]
+    # a model-free checkpoint has nothing to probe: a clear error, not a traceback deep inside
+    sac_dir, _ = _debug_run("sac", tmp_path_factory)
+    bad = subprocess.run([PY, "-m", "tb3nav.recipes.probe_world_model", f"checkpoint={sac_dir / 'last.pt'}"],
+                         cwd=ROOT, env=subprocess_env(), capture_output=True, text=True, timeout=90)
+    assert bad.returncode != 0 and "has no world model to probe" in bad.stderr

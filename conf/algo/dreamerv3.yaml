@@ -52,6 +52,7 @@ free_bits: 1.0
 lambda_dynamic: 1.0
 lambda_representation: 0.1
 lambda_reco: 1.0
+reco_part_weights: {}     # e.g. {goal: 100}: extra decoder weight on a part of the observation (PartWeightedModelLoss)
 lambda_reward: 1.0
 lambda_continue: 1.0
 replay_value_loss_weight: 0.3

@@ -9,8 +9,9 @@ Writes a JSON list of records, one per (backend, motion, stage, beams, robots[, 
 ``clearance()``), ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per
 step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine
 reads slower). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``;
-kinematic 360 beams at N = 32 also over two processes (a TorchRL ``ParallelEnv`` of two batched envs of N/2 robots:
-PyBullet holds the GIL, so a second core needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
+kinematic 360 beams at N = 32 also over two processes (:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
+``ParallelEnv`` of two batched envs of N/2 robots, and two plain processes: PyBullet holds the GIL, so a second core
+needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
 N up to 4096 on stages 4 and 6. Each measurement runs for a time budget (``--min-time``, at least ``--min-steps``
 steps, at most ``--max-time``), so the full grid takes a few minutes and ``--quick`` well under one.
 """
@@ -149,14 +150,12 @@ def bench_single(backend, motion, stage, beams, robots, budget, common) -> dict:
 
 
 def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
-    """Two worker processes (TorchRL ``ParallelEnv``), each a batched env of ``robots // 2`` robots. Each worker casts
-    its rays serially (``ray_threads=1``): with one process per core a ray worker thread would only compete."""
-    from torchrl.envs import ParallelEnv
+    """Two worker processes behind one TorchRL ``ParallelEnv`` (:func:`tb3nav.envs.parallel.make_parallel_env`: each
+    a batched env of ``robots // 2`` robots casting its rays serially, the parent sleeping while it waits)."""
+    from tb3nav.envs.parallel import make_parallel_env
 
-    cfg = NavEnvConfig(stage=stage, num_robots=robots // 2, beams=beams, backend=backend, motion=motion,
-                       ray_threads=1)
-    fns = [functools.partial(make_env, cfg, seed) for seed in (0, 1)]  # picklable for the spawned workers
-    env = ParallelEnv(2, fns, num_threads=1, num_sub_threads=1)
+    cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion)
+    env = make_parallel_env(cfg, processes=2, seed=0)
     try:
         rate, steps, _ = _env_rate(env, *budget)  # the workers' CPU time is not this process's
     finally:

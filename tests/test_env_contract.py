@@ -3,6 +3,7 @@ are the models): specs, seeding, reset masks, terminated vs truncated, rewards, 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -12,7 +13,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import tb3nav.envs  # noqa: F401  (registers the Gymnasium ids)
-from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
+from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv, make_env
 from tb3nav.envs.stages import known_stages
 
 BACKENDS = ["pybullet", "tensor"]
@@ -261,3 +262,32 @@ def test_real_time_mode_paces_steps_to_the_control_period():
     # The first step starts the clock; the next three each wait for the 0.15 s period (6.67 Hz, the study's loop).
     assert 3 * 0.15 - 0.01 <= elapsed < 4 * 0.15 + 0.2
     env.close()
+
+
+def test_parallel_env_splits_robots_over_processes():
+    """make_parallel_env: [processes, N / processes] robots, worker i seeded seed + i, stepping exactly like a single
+    env of its robots (the parent waits without spinning: YieldingParallelEnv); an uneven split is a clear error."""
+    from tb3nav.envs.parallel import YieldingParallelEnv, make_parallel_env
+
+    cfg = NavEnvConfig(stage="2", num_robots=4, beams=10, backend="tensor")
+    with pytest.raises(ValueError, match="4 robots do not split evenly over 3 processes"):
+        make_parallel_env(cfg, processes=3)
+    with pytest.raises(ValueError, match="processes: must be an int >= 1"):
+        make_parallel_env(cfg, processes=0)
+    env = make_parallel_env(cfg, processes=2, seed=5)
+    twin = make_env(dataclasses.replace(cfg, num_robots=2, ray_threads=1), seed=6)  # worker 1's twin
+    try:
+        assert isinstance(env, YieldingParallelEnv) and tuple(env.batch_size) == (2, 2)
+        td, twin_td = env.reset(), twin.reset()
+        assert torch.equal(td["observation"][1], twin_td["observation"])
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(8):
+            action = torch.rand(2, 2, 2, generator=gen) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+            td["action"], twin_td["action"] = action, action[1].clone()
+            out, td = env.step_and_maybe_reset(td)
+            twin_out, twin_td = twin.step_and_maybe_reset(twin_td)
+            assert torch.equal(out["next", "observation"][1], twin_out["next", "observation"])
+            assert torch.equal(out["next", "reward"][1], twin_out["next", "reward"])
+    finally:
+        env.close()
+        twin.close()

@@ -15,13 +15,16 @@ Writes go to ``<name>.tmp`` then ``os.replace``, so a run killed mid-write leave
 
 from __future__ import annotations
 
+import copy
 import os
 import random
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -146,3 +149,58 @@ def restore_rng(state: Mapping[str, Any], env: Any = None) -> None:
             )
         for name, gen in generators.items():
             gen.set_state(state["env"][name])
+
+
+def compact_buffer_state(state: dict) -> dict:
+    """A replay buffer's ``state_dict()`` with its storage cut to the rows written so far.
+
+    TorchRL's ``LazyTensorStorage`` allocates its whole capacity at the first write and its ``state_dict`` holds all
+    of it (a 200k-transition DreamerV3 buffer at 360 beams is ~0.6 GB of mostly zeros after 20k env steps). Rows past
+    the writer's count were never written, so dropping them loses nothing; :func:`expand_buffer_state` restores the
+    shape before ``load_state_dict``.
+    """
+    storage = state.get("_storage", {})
+    data, writer = storage.get("_storage"), state.get("_writer", {})
+    if data is None or "_write_count" not in writer:
+        return state
+    rows = min(int(writer["_write_count"]), _leading(data))
+    out = dict(state)
+    out["_storage"] = {**storage, "_storage": _map_tensors(data, lambda t: t[:rows].clone()),
+                       "_capacity_rows": _leading(data)}
+    return out
+
+
+def expand_buffer_state(state: dict) -> dict:
+    """Undo :func:`compact_buffer_state` (zero rows appended up to the saved capacity); other states pass through."""
+    storage = state.get("_storage", {})
+    if "_capacity_rows" not in storage:
+        return state
+    capacity = int(storage["_capacity_rows"])
+
+    def pad(t):
+        if t.shape[0] >= capacity:
+            return t
+        zeros = torch.zeros_like(t[:1]).expand(capacity - t.shape[0], *t.shape[1:])
+        return torch.cat([t, zeros.clone()], 0)
+
+    out = dict(state)
+    out["_storage"] = {k: v for k, v in storage.items() if k != "_capacity_rows"}
+    out["_storage"]["_storage"] = _map_tensors(storage["_storage"], pad)
+    return out
+
+
+def _leading(data) -> int:
+    if isinstance(data, (torch.Tensor, TensorDictBase)):
+        return int(data.shape[0])
+    return _leading(next(iter(data.values())))
+
+
+def _map_tensors(data, fn):
+    """``fn`` on every tensor (a TensorDict as a whole: its batch size is what the storage indexes)."""
+    if isinstance(data, (torch.Tensor, TensorDictBase)):
+        return fn(data)
+    out = OrderedDict((k, _map_tensors(v, fn)) for k, v in data.items())
+    metadata = getattr(data, "_metadata", None)  # a TensorDict state dict keeps its batch sizes there
+    if metadata is not None:
+        out._metadata = copy.deepcopy(metadata)
+    return out

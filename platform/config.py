@@ -118,10 +118,11 @@ class TrainConfig:
         eval_gif: save the first evaluation frames of each evaluation as a GIF (and log it to wandb as video).
         eval_gif_frames: the most frames per GIF.
         checkpoint_every: env steps between two ``last.pt`` checkpoints (0: only at the end).
-        checkpoint_replay_buffer: also save the replay buffer (``replay_buffer.pt``) with each checkpoint, so a
-            resumed run continues on the same data. Off by default (it can be hundreds of MB); without it a
-            resumed run refills the buffer with ``algo.prefill_steps`` env steps of its current policy before
-            its next update, and the update count then continues at the same ratio.
+        checkpoint_replay_buffer: also save the replay buffer (``replay_buffer.pt``, only the rows written so far)
+            with each ``last.pt``, so a resumed run continues on the same data and loses nothing. On by default;
+            ``false`` saves disk (360 beams: ~3 kB per stored transition) at a price: a resumed run then refills
+            the buffer with ``algo.prefill_steps`` env steps of its current policy before its next update, and
+            the update count continues at the same ratio.
         resume: restart from ``<run_dir>/last.pt`` when it exists (the same command resumes a killed run).
             ``False`` with a checkpoint present is an error, never a silent fresh start over old files.
         algo_preset: name of an entry of ``algo.presets`` to merge into ``algo`` (e.g. ``debug``).
@@ -138,7 +139,7 @@ class TrainConfig:
     eval_gif: bool = False
     eval_gif_frames: int = 300
     checkpoint_every: int = 5_000
-    checkpoint_replay_buffer: bool = False
+    checkpoint_replay_buffer: bool = True
     resume: bool = True
     algo_preset: Optional[str] = None
     device: str = "cpu"

@@ -56,6 +56,8 @@ from tb3nav.platform.checkpoint import (
     atomic_torch_save,
     capture_rng,
     check_compatible,
+    compact_buffer_state,
+    expand_buffer_state,
     load_checkpoint,
     restore_rng,
     CHECKPOINT_FORMAT,
@@ -281,8 +283,8 @@ def _save_checkpoint(run: Run, state: LoopState, name: str = "last.pt") -> None:
     if name == "last.pt" and run.cfg.train.checkpoint_replay_buffer:
         # The buffer first: a kill between the two writes leaves a buffer newer than last.pt, which resume
         # detects through the step recorded next to it.
-        atomic_torch_save({"env_steps": state.env_steps, "state": run.replay_buffer.state_dict()},
-                          run.run_dir / "replay_buffer.pt")
+        buffer_state = compact_buffer_state(run.replay_buffer.state_dict())
+        atomic_torch_save({"env_steps": state.env_steps, "state": buffer_state}, run.run_dir / "replay_buffer.pt")
     atomic_torch_save(_checkpoint_state(run, state), run.run_dir / name)
 
 
@@ -316,7 +318,10 @@ def _resume(run: Run) -> LoopState | None:
             raise CheckpointError(
                 f"{str(buffer_path)!r} is at env step {saved['env_steps']}, last.pt at {state.env_steps}"
             )
-        run.replay_buffer.load_state_dict(saved["state"])
+        try:
+            run.replay_buffer.load_state_dict(expand_buffer_state(saved["state"]))
+        except Exception as error:
+            raise CheckpointError(f"{str(buffer_path)!r} does not fit this run's replay buffer: {error}") from error
     else:
         # No saved data: refill `prefill` env steps before the next update; the count then continues at the ratio.
         state.learn_start_env_steps = max(state.learn_start_env_steps, state.env_steps + prefill)

@@ -12,9 +12,10 @@ pybullet never releases the GIL (``shared/notes/performance.md``), so one proces
 
 Worker ``i`` is seeded ``seed + i``. :class:`YieldingParallelEnv` is TorchRL's ``ParallelEnv`` with one change: while
 the workers step, the parent sleeps between polls of their done flags instead of spinning. TorchRL 0.15's parent
-spin-polls shared memory (``batched_envs.py``, ``_wait_for_workers``), which keeps a whole core busy; with two
-workers on a 2-core machine that core is taken from a worker (measured here: 1,750 robot-steps/s through the
-spinning parent against 3,402 for two plain processes, kinematic, 360 beams, N = 32).
+spin-polls shared memory (``batched_envs.py``, ``_wait_for_workers``), which keeps a whole core busy while the
+workers step. Measured here (kinematic, 360 beams, N = 32, 2 cores): 1,750 robot-steps/s through the spinning parent,
+1,726–1,972 with this one, 2,467–3,402 for two plain processes: sleeping frees the parent's core for other work but
+the remaining gap lies elsewhere in the ``ParallelEnv`` step (shared-memory copies, the reset path), not measured.
 """
 
 from __future__ import annotations

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import functools
 import importlib
 import json
 import math
@@ -31,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv, make_env
+from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
 
 #: The study's ROS 2 + Gazebo loop: one robot, 0.15 s per step (shared/notes/performance.md).
 GAZEBO_STEPS_PER_S = 6.67

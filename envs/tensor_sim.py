@@ -13,12 +13,12 @@ with tensor algebra instead of a physics engine:
   ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major
   blocks), and the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces
   are kept (``A x B < 0``: the origin lies outside the face's line), which halves the work and gives the issue's
-  rule: a ray whose start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as in PyBullet (a
-  surface nearer than that is invisible) and a ray that meets nothing reads ``range_max``. Cylinders use the entry
-  root of the ray-circle equation, written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular offset) so that
-  it stays accurate near tangency. (The PyBullet backend's triangle mesh differs in one case only: a ray starting
-  inside an obstacle sees the inner side of its far face there. That needs the LIDAR within ``range_min`` of a
-  surface, a collision state.)
+  rule: a ray whose start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as
+  in PyBullet (a surface nearer than that is invisible) and a ray that meets nothing reads ``range_max``. Cylinders
+  use the entry root of the ray-circle equation, written as ``b - sqrt((r - h)(r + h))`` (``h`` the perpendicular
+  offset) so that it stays accurate near tangency. (The PyBullet backend's triangle mesh differs in one case only:
+  a ray starting inside an obstacle sees the inner side of its far face there. That needs the LIDAR within
+  ``range_min`` of a surface, a collision state.)
 - **Culling**: a grid of 0.25 m cells over the arena (plus a ``range_max`` margin) lists, per cell, the edges that
   can be a front face within ``range_max`` of some point of the cell, and the boxes within reach of the robot's
   footprint or of the clearance cap. Each robot gathers its cell's fixed-size candidate lists, so the shapes never
@@ -263,8 +263,8 @@ class TensorSimulator(NavSimulator):
 
         pad_edge = torch.tensor([[_FAR, _FAR, _FAR, _FAR]], dtype=f64)  # A x B = 0: never a front face
         pad_box = torch.tensor([[_FAR, _FAR, 1.0, 0.0, 0.0, 0.0]], dtype=f64)
-        self._edges = torch.cat([edges, pad_edge]).to(dev)
-        self._edge_columns = self._edges.T.contiguous()  # [4, S + 1]: gathers give contiguous [4, n, K] blocks
+        # [4, S + 1] (x0, y0, x1, y1 rows): gathers from it give contiguous [4, n, K] blocks
+        self._edge_columns = torch.cat([edges, pad_edge]).T.contiguous().to(dev)
         self._boxes = torch.cat([box_rows, pad_box]).to(dev)
         self._cylinders = cyl.to(dev)
         self._footprint = footprint.to(dev)
@@ -474,8 +474,6 @@ class TensorSimulator(NavSimulator):
         out = torch.empty_like(ranges)
         out[order] = ranges
         return out
-
-
 
 
 def _nearest_hits_impl(stacked: torch.Tensor, cross_rhs: torch.Tensor) -> torch.Tensor:

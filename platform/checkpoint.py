@@ -163,10 +163,11 @@ def compact_buffer_state(state: dict) -> dict:
     data, writer = storage.get("_storage"), state.get("_writer", {})
     if data is None or "_write_count" not in writer:
         return state
-    rows = min(int(writer["_write_count"]), _leading(data))
+    capacity = _leading(data)
+    rows = min(int(writer["_write_count"]), capacity)
     out = dict(state)
-    out["_storage"] = {**storage, "_storage": _map_tensors(data, lambda t: t[:rows].clone()),
-                       "_capacity_rows": _leading(data)}
+    kept = _map_tensors(data, lambda t: t[:rows].clone())
+    out["_storage"] = {**storage, "_storage": kept, "_capacity_rows": capacity}
     return out
 
 

@@ -195,7 +195,8 @@ def test_buffer_checkpoint_keeps_only_written_rows_and_round_trips():
             dim_extend=1, batch_size=8)
 
     original = make()
-    data = TensorDict({"obs": torch.randn(4, 10, 3), ("next", "done"): torch.zeros(4, 10, 1, dtype=torch.bool)}, [4, 10])
+    data = TensorDict({"obs": torch.randn(4, 10, 3), ("next", "done"): torch.zeros(4, 10, 1, dtype=torch.bool)},
+                      [4, 10])
     original.extend(data)
     state = compact_buffer_state(original.state_dict())
     assert state["_storage"]["_storage"]["obs"].shape == (10, 4, 3)  # 10 written rows of the 250 allocated

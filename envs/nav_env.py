@@ -217,7 +217,7 @@ class TurtleBot3NavEnv(EnvBase):
         self._steps = torch.zeros(n, dtype=torch.long, device=dev)
         self._prev_action = torch.zeros(n, 2, dtype=torch.float32, device=dev)
         self._ranges = torch.zeros(n, cfg.beams, dtype=torch.float32, device=dev)
-        self._cache: dict[str, TensorDict] = {}  # "last_obs": the latest observation of every robot
+        self._started = False  # the first reset covers every robot, whatever its mask
         self._next_wall_time = 0.0
         self._action_low = torch.tensor([0.0, -1.0], device=dev)
         self._action_high = torch.tensor([1.0, 1.0], device=dev)
@@ -356,13 +356,14 @@ class TurtleBot3NavEnv(EnvBase):
 
     # ----------------------------------------------------------------------------------------------- EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        n = self.config.num_robots
+        n, dev = self.config.num_robots, self.device
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(n)
-        last_obs = self._cache.get("last_obs")
-        if mask is None or last_obs is None:
-            ids = torch.arange(n, device=self.device)
+        if mask is None or not self._started:
+            ids = torch.arange(n, device=dev)
+            if not self._started:
+                self._started = True
         else:
             ids = mask.nonzero().flatten()
         k = int(ids.numel())
@@ -375,23 +376,22 @@ class TurtleBot3NavEnv(EnvBase):
             start = self._start_pose.expand(k, 3)
             polar = self._goal_polar(start, self._goals[ids])
             lidar, goal, prev = self._normalise(self._ranges[ids], polar, self._prev_action[ids])
-        false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        if last_obs is None or k == n:  # the first reset always covers every robot (ids above)
-            out = self._pack(lidar, goal, prev, {key: false.clone() for key in INFO_KEYS})
-        else:
-            out = last_obs.clone()
-            if k:
-                out["lidar"][ids] = lidar
-                out["goal"][ids] = goal
-                out["prev_action"][ids] = prev
-                out["observation"][ids] = torch.cat([lidar, goal, prev], dim=-1)
-            for key in INFO_KEYS:
-                out[key] = false.clone()
-        out.set("done", false.clone())
-        out.set("terminated", false.clone())
-        out.set("truncated", false.clone())
-        self._cache["last_obs"] = out.exclude("done", "terminated", "truncated")
-        return out
+        # six false [N, 1] flags as columns of one tensor: separate memory each, one allocation
+        false = torch.zeros(n, len(INFO_KEYS) + 3, dtype=torch.bool, device=dev)
+        flags = {key: false[:, i : i + 1] for i, key in enumerate((*INFO_KEYS, "done", "terminated", "truncated"))}
+        if k == n:
+            return self._pack(lidar, goal, prev, flags)
+        # A partial reset: only the masked rows are ever read. EnvBase.reset merges this output into its input with
+        # ``where(~_reset, ...)`` (torchrl.envs.utils._update_during_reset), so every other row comes from the input
+        # tensordict; they are left at zero here instead of being copied from the last step.
+        parts = []
+        for value in (lidar, goal, prev) if k else ():
+            full = torch.zeros(n, value.shape[-1], dtype=value.dtype, device=dev)
+            full[ids] = value
+            parts.append(full)
+        if not k:
+            parts = [torch.zeros(n, w, dtype=torch.float32, device=dev) for w in (self.config.beams, 2, 2)]
+        return self._pack(*parts, flags)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg, task = self.config, self.task
@@ -429,8 +429,6 @@ class TurtleBot3NavEnv(EnvBase):
             prev,
             {"success": flags[:, 0:1], "collision": flags[:, 1:2], "timeout": flags[:, 2:3]},
         )
-        self._cache["last_obs"] = out
-        out = out.copy()
         out._set_str("reward", reward.to(torch.float32).unsqueeze(-1), validated=True, inplace=False)
         out._set_str("terminated", flags[:, 3:4], validated=True, inplace=False)
         out._set_str("truncated", flags[:, 4:5], validated=True, inplace=False)

@@ -10,8 +10,10 @@ with tensor algebra instead of a physics engine:
   cylinders into one ``[C, 3]`` tensor. A beam ``d`` from the LIDAR origin hits edge ``A -> B`` (both relative to
   the origin) iff ``d x A >= 0`` and ``d x B <= 0``, at range ``t = (A x B) / (d x (B - A))``. With the beam
   directions fixed in the robot frame, every cross product of every (robot, edge, beam) comes out of one
-  ``[4 n K, 3] @ [3, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major
-  blocks), and the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`). Only *front* faces
+  ``[3 n K, 2] @ [2, B]`` matrix product per chunk of robots (its operand built as contiguous coefficient-major
+  blocks), and the hit test is folded into adds and clamps (see :func:`_nearest_hits_impl`); the test that a hit
+  lies beyond ``range_min`` runs only for chunks holding a robot within ``range_min`` of a surface (from the exact
+  clearance, computed once per pose update and shared with :meth:`TensorSimulator.clearance`). Only *front* faces
   are kept (``A x B < 0``: the origin lies outside the face's line), which halves the work and gives the issue's
   rule: a ray whose start point lies inside an obstacle does not see that obstacle. Rays start at ``range_min`` as
   in PyBullet (a surface nearer than that is invisible) and a ray that meets nothing reads ``range_max``. Cylinders
@@ -59,6 +61,9 @@ GPU_CHUNK_ELEMENTS = 1 << 27
 #: scale that turns a failed hit condition (a negative margin, metres or 1/metres) into a huge negative 1/range;
 #: a miss passing within about 1e-10 m of an edge's end can read as a hit: far below float32 resolution.
 HIT_PENALTY = 1.0e12
+#: a robot whose clearance exceeds range_min by this much cannot see a surface nearer than range_min (float32
+#: ranges round by ~1e-7 m), so its scan skips that test.
+NEAR_TEST_SLACK = 1.0e-4
 
 
 def _spans(obstacle: Box | Cylinder, z: float) -> bool:
@@ -95,10 +100,10 @@ def _point_segment_distance(points: torch.Tensor, edges: torch.Tensor) -> torch.
     return (rel - u[..., None] * e).norm(dim=-1)
 
 
-def _point_box_signed_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
-    """Signed distance from points to boxes (``boxes`` as in :func:`_box_rows`, broadcast against px, py): the
-    distance to the boundary outside, minus the depth below the nearest face inside."""
-    cx, cy, c, s, hx, hy = boxes.unbind(-1)
+def _point_box_signed_distance(px, py, boxes) -> torch.Tensor:
+    """Signed distance from points to boxes (``boxes`` as in :func:`_box_rows`, or its six columns as a sequence,
+    broadcast against px, py): the distance to the boundary outside, minus the depth below the nearest face inside."""
+    cx, cy, c, s, hx, hy = boxes.unbind(-1) if isinstance(boxes, torch.Tensor) else boxes
     dx, dy = px - cx, py - cy
     qx = (c * dx + s * dy).abs() - hx  # > 0: outside the slab along the box's x axis
     qy = (-s * dx + c * dy).abs() - hy
@@ -266,6 +271,8 @@ class TensorSimulator(NavSimulator):
         # [4, S + 1] (x0, y0, x1, y1 rows): gathers from it give contiguous [4, n, K] blocks
         self._edge_columns = torch.cat([edges, pad_edge]).T.contiguous().to(dev)
         self._boxes = torch.cat([box_rows, pad_box]).to(dev)
+        # [G + 1, 6, Kb]: each cell's near boxes, column-major, for the clearance's one row gather per robot
+        self._near_box_table = self._boxes[self._near_candidates].transpose(1, 2).contiguous()
         self._cylinders = cyl.to(dev)
         self._footprint = footprint.to(dev)
         # beam directions in the robot frame as the right-hand side of the cross products: [2, B] (-sin, cos)
@@ -273,8 +280,8 @@ class TensorSimulator(NavSimulator):
         ang = self.beam_angles
         self._cross_rhs = torch.stack([-torch.sin(ang), torch.cos(ang)]).to(ray_dtype)
         self._dot_rhs = torch.stack([torch.cos(ang), torch.sin(ang)]).to(ray_dtype)
-        self._hit_rhs = torch.cat([self._cross_rhs, torch.ones_like(self._cross_rhs[:1])])  # [3, B]
         self._poses = torch.zeros(self.num_robots, 3, dtype=f64, device=dev)
+        self._clearance_cache: torch.Tensor | None = None  # clearance() of the current poses
         sx, sy, syaw = stage.start_pose
         self._poses[:] = torch.tensor([sx, sy, math.atan2(math.sin(syaw), math.cos(syaw))], dtype=f64, device=dev)
 
@@ -298,6 +305,7 @@ class TensorSimulator(NavSimulator):
             )
         yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
         self._poses[ids] = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
+        self._clearance_cache = None
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
         """Exact unicycle motion of every robot (no collision response: the env ends episodes on contact)."""
@@ -311,6 +319,7 @@ class TensorSimulator(NavSimulator):
         if not float(duration) > 0:
             raise ValueError(f"duration: must be > 0 s, got {duration!r}")
         self._poses = unicycle_step(self._poses, linear, angular, float(duration))
+        self._clearance_cache = None
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
@@ -319,10 +328,18 @@ class TensorSimulator(NavSimulator):
         return self._scan_rows(self._poses)
 
     def clearance(self) -> torch.Tensor:
-        ox, oy, _, _ = self._lidar_origins(self._poses)
-        boxes = self._boxes[self._near_candidates[self._cells(ox, oy)]]  # [N, Kb, 6]
+        """Exact planar distance from each LIDAR origin to the nearest obstacle surface, 0 inside one, capped at
+        :attr:`clearance_cap`; computed once per pose update (the scan reads it too, see :meth:`_scan_rows`)."""
+        if self._clearance_cache is None:
+            self._clearance_cache = self._clearance(self._poses)
+        return self._clearance_cache.clone()
+
+    def _clearance(self, poses: torch.Tensor) -> torch.Tensor:
+        ox, oy, _, _ = self._lidar_origins(poses)
+        # [N, 6, Kb]: one row gather from the per-cell table (advanced indexing of [M, 6] box rows costs 4x more)
+        boxes = torch.index_select(self._near_box_table, 0, self._cells(ox, oy))
         # signed: negative inside a box (depth), and inside anything the clearance is 0, as in the PyBullet backend
-        dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes).amin(1)
+        dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes.unbind(1)).amin(1)
         if self.num_cylinders:
             cyl = self._cylinders
             to_centre = torch.hypot(ox[:, None] - cyl[:, 0], oy[:, None] - cyl[:, 1])
@@ -424,33 +441,41 @@ class TensorSimulator(NavSimulator):
         a_cross_b = end_x[0] * end_y[1] - end_y[0] * end_x[1]  # < 0: the origin is outside: a front face
         # 1 / range = d x (A - B) / -(A x B) for a hit; weight 0 removes back faces and the padding rows.
         weight = (-1.0 / a_cross_b.clamp(max=-1e-300)).mul_(a_cross_b < 0)
-        # [coefficient, quantity, n, K]; quantities (chord, 0), (A, 0), (-B, 0), (-chord, 1/range_min) with
-        # chord = (A - B) * weight: see _nearest_hits_impl. The copies round to ray_dtype.
-        stacked = torch.empty(3, 4, n, k, dtype=dt, device=c.device)
-        stacked[0, 0] = (end_x[0] - end_x[1]).mul_(weight)
-        stacked[1, 0] = (end_y[0] - end_y[1]).mul_(weight)
+        # [coefficient, quantity, n, K]; quantities chord, A and -B, with chord = (A - B) * weight: see
+        # _nearest_hits_impl. The writes round to ray_dtype (computed in float64, cast on store).
+        stacked = torch.empty(2, 3, n, k, dtype=dt, device=c.device)
+        torch.mul(end_x[0] - end_x[1], weight, out=stacked[0, 0])
+        torch.mul(end_y[0] - end_y[1], weight, out=stacked[1, 0])
         stacked[0, 1] = end_x[0]
         stacked[1, 1] = end_y[0]
-        stacked[0, 2] = end_x[1].neg_()
-        stacked[1, 2] = end_y[1].neg_()
-        torch.neg(stacked[:2, 0], out=stacked[:2, 3])
-        stacked[2, :3] = 0.0
-        stacked[2, 3] = 1.0 / self.range_min
+        torch.mul(end_x[1], -1.0, out=stacked[0, 2])
+        torch.mul(end_y[1], -1.0, out=stacked[1, 2])
         chunk = self.chunk_elements
         if chunk is None:  # CPU default, scaled by the intra-op threads that share each chunk
             chunk = CPU_CHUNK_ELEMENTS * max(1, torch.get_num_threads())
+        inv_range_min = 1.0 / self.range_min
         if order is not None:
+            # Hits nearer than range_min are possible only for a LIDAR within range_min of a surface (every hit
+            # point lies on one): chunks free of such robots skip that test (same ranges, a quarter less work).
+            # The clearance is exact, and the env reads it this step anyway (cached).
+            near = None  # None: test every chunk
+            if poses is self._poses:
+                near = (self.clearance()[order] < self.range_min + NEAR_TEST_SLACK).tolist()
             best = torch.empty(n, beams, dtype=dt, device=c.device)
             i = 0
             while i < n:
                 width = widths[i]
                 rows = max(1, chunk // (width * beams))
-                best[i : i + rows] = _nearest_hits_impl(stacked[:, :, i : i + rows, :width], self._hit_rhs)
+                test_near = near is None or any(near[i : i + rows])
+                best[i : i + rows] = _nearest_hits_impl(
+                    stacked[:, :, i : i + rows, :width], self._cross_rhs, inv_range_min if test_near else None
+                )
                 i += rows
         else:  # fixed shapes: no host synchronisation
             rows = max(1, chunk // max(k * beams, 1))
             best = torch.cat(
-                [_nearest_hits_impl(stacked[:, :, i : i + rows], self._hit_rhs) for i in range(0, n, rows)]
+                [_nearest_hits_impl(stacked[:, :, i : i + rows], self._cross_rhs, inv_range_min)
+                 for i in range(0, n, rows)]
             )
         ranges = best.clamp_(min=0.0).reciprocal_()  # no hit: 1 / 0 = inf
         if self.num_cylinders:
@@ -476,25 +501,29 @@ class TensorSimulator(NavSimulator):
         return out
 
 
-def _nearest_hits_impl(stacked: torch.Tensor, cross_rhs: torch.Tensor) -> torch.Tensor:
+def _nearest_hits_impl(
+    stacked: torch.Tensor, cross_rhs: torch.Tensor, inv_range_min: float | None
+) -> torch.Tensor:
     """Largest 1/range over the candidate edges for every beam: ``[n, B]``, <= 0 where nothing is hit.
 
-    ``stacked`` is ``[3, 4, n, K]`` (coefficient, quantity, robot, edge): ``(chord, 0)``, ``(A, 0)``, ``(-B, 0)`` and
-    ``(-chord, 1/range_min)`` with ``chord = (A - B) * weight``, so that one matrix product with ``cross_rhs``
-    (``[3, B]``: ``-sin``, ``cos``, ``1``) gives ``1/range = d x chord``, ``d x A``, ``B x d`` and
-    ``1/range_min - 1/range`` for every beam ``d``. Only that product, mul/min/clamp and adds touch the
-    ``[n, K, B]`` temporaries: comparisons, bool masks and ``torch.where`` cost 4-15x more per element on CPU
-    (measured). A hit on a front face needs ``d x A`` and ``B x d`` of the same sign and a positive ``1/range``
-    (then both are >= 0), and ``1/range <= 1/range_min``. ``margin = min((d x A)(B x d), 1/range_min - 1/range)``
-    is >= 0 exactly for those; adding ``HIT_PENALTY * min(margin, 0)`` leaves hits unchanged and sends every other
+    ``stacked`` is ``[2, 3, n, K]`` (coefficient, quantity, robot, edge): ``chord``, ``A`` and ``-B`` with
+    ``chord = (A - B) * weight``, so that one matrix product with ``cross_rhs`` (``[2, B]``: ``-sin``, ``cos``)
+    gives ``1/range = d x chord``, ``d x A`` and ``B x d`` for every beam ``d``. Only that product, mul/min/clamp
+    and adds touch the ``[n, K, B]`` temporaries: comparisons, bool masks and ``torch.where`` cost 4-15x more per
+    element on CPU (measured). A hit on a front face needs ``d x A`` and ``B x d`` of the same sign and a positive
+    ``1/range`` (then both are >= 0), and ``1/range <= inv_range_min`` (skipped when ``inv_range_min`` is None: the
+    caller knows no surface lies within range_min). ``margin = min((d x A)(B x d), inv_range_min - 1/range)`` is
+    >= 0 exactly for those; adding ``HIT_PENALTY * min(margin, 0)`` leaves hits unchanged and sends every other
     pair far below zero, so the max over edges is the nearest hit.
     """
     _, _, n, k = stacked.shape
-    # one GEMM for all four; the transposed left operand is what BLAS reads without a copy
-    products = (stacked.reshape(3, -1).T @ cross_rhs).view(4, n, k, -1)
-    inv_range, margin, other_side, near_margin = products.unbind(0)
+    # one GEMM for all three; the transposed left operand is what BLAS reads without a copy
+    products = (stacked.reshape(2, -1).T @ cross_rhs).view(3, n, k, -1)
+    inv_range, margin, other_side = products.unbind(0)
     margin = margin.mul_(other_side)
-    margin = torch.minimum(margin, near_margin, out=margin).clamp_(max=0.0)
+    if inv_range_min is not None:
+        margin = torch.minimum(margin, torch.rsub(inv_range, inv_range_min), out=margin)
+    margin = margin.clamp_(max=0.0)
     inv_range = inv_range.add_(margin, alpha=HIT_PENALTY)
     if inv_range.shape[-1] >= 64:
         return inv_range.amax(1)

@@ -24,6 +24,7 @@ import importlib
 import json
 import math
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -70,9 +71,16 @@ def _timed_loop(fn, min_time: float, min_steps: int, max_time: float) -> tuple[i
             return count, elapsed, time.process_time() - cpu_start
 
 
-def _env_rate(env, min_time: float, min_steps: int, max_time: float) -> tuple[float, int, float]:
+#: timed windows per measurement (``--repeats``); the record's rate is their median (a gc pass or a burst of the
+#: shared VM's neighbours lands in one window, not in the median).
+REPEATS = 3
+
+
+def _env_rate(env, min_time: float, min_steps: int, max_time: float,
+              repeats: int = REPEATS) -> tuple[float, int, float, list[float]]:
     """Robot-steps per wall second and per CPU second of ``step_and_maybe_reset`` with random actions (uniform over
-    the action spec), and the number of steps measured."""
+    the action spec): the medians over ``repeats`` consecutive timed windows, the steps of all windows, and every
+    window's wall rate."""
     td = env.reset()
     state = {"td": td}
 
@@ -83,9 +91,43 @@ def _env_rate(env, min_time: float, min_steps: int, max_time: float) -> tuple[fl
 
     for _ in range(3):  # warm-up: first-call allocations, lazy imports
         one_step()
-    steps, elapsed, cpu = _timed_loop(one_step, min_time, min_steps, max_time)
     robots = math.prod(env.batch_size)
-    return robots * steps / elapsed, steps, robots * steps / max(cpu, 1e-9)
+    rates, cpu_rates, total = [], [], 0
+    for _ in range(repeats):
+        steps, elapsed, cpu = _timed_loop(one_step, min_time, min_steps, max_time)
+        rates.append(robots * steps / elapsed)
+        cpu_rates.append(robots * steps / max(cpu, 1e-9))
+        total += steps
+    return statistics.median(rates), total, statistics.median(cpu_rates), rates
+
+
+def empty_world_ray_ceiling(rays: int = 11_520, repeats: int = 15) -> float:
+    """Rays per second of ``rayTestBatch`` in an empty PyBullet world (one serial call of ``rays`` rays, the size of a
+    360-beam scan of 32 robots; median of ``repeats``): what the shared machine allows at this moment, since the ray
+    API's per-ray overhead of building the result tuples dominates there. shared/notes/performance.md measured 2.5-2.8
+    million rays/s on these machines; records carry this figure so that runs on a slower or faster VM compare."""
+    import gc
+
+    import numpy as np
+    import pybullet as p
+
+    client = p.connect(p.DIRECT)
+    try:
+        angle = np.linspace(0.0, 2.0 * np.pi, rays, endpoint=False)
+        start = np.zeros((rays, 3))
+        end = np.ascontiguousarray(np.stack([3.5 * np.cos(angle), 3.5 * np.sin(angle), np.zeros(rays)], axis=1))
+        times = []
+        for _ in range(repeats + 1):
+            gc.disable()
+            t = time.perf_counter()
+            hits = p.rayTestBatch(start, end, numThreads=1, physicsClientId=client)
+            np.fromiter((h[2] for h in hits), dtype=np.float64, count=rays)
+            del hits
+            times.append(time.perf_counter() - t)
+            gc.enable()
+        return rays / statistics.median(times[1:])
+    finally:
+        p.disconnect(physicsClientId=client)
 
 
 def _sim_ms(sim, num_robots: int, min_time: float, min_steps: int, max_time: float) -> dict:
@@ -112,7 +154,8 @@ def _sim_ms(sim, num_robots: int, min_time: float, min_steps: int, max_time: flo
     return out
 
 
-def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_rate, sim_ms, common) -> dict:
+def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_rate, sim_ms, common,
+            window_rates=None) -> dict:
     rec = {
         "backend": backend,
         "motion": motion,
@@ -121,6 +164,7 @@ def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_r
         "robots": robots,
         "processes": processes,
         "robot_steps_per_s": round(rate, 1),
+        "robot_steps_per_s_windows": None if window_rates is None else [round(r, 1) for r in window_rates],
         "env_steps_per_s": round(rate / robots, 2),
         "steps_measured": steps,
         "robot_steps_per_cpu_s": None if cpu_rate is None else round(cpu_rate, 1),
@@ -140,12 +184,12 @@ def bench_single(backend, motion, stage, beams, robots, budget, common) -> dict:
                        ray_threads=common["ray_threads"])
     env = TurtleBot3NavEnv(cfg, seed=0)
     try:
-        rate, steps, cpu_rate = _env_rate(env, *budget)
+        rate, steps, cpu_rate, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
         sim_ms = _sim_ms(env.sim, robots, *budget)
     finally:
         env.close()
     return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
-                   {**common, "mode": "single"})
+                   {**common, "mode": "single"}, windows)
 
 
 def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
@@ -156,11 +200,12 @@ def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion)
     env = make_parallel_env(cfg, processes=2, seed=0)
     try:
-        rate, steps, _ = _env_rate(env, *budget)  # the workers' CPU time is not this process's
+        # the workers' CPU time is not this process's
+        rate, steps, _, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
     finally:
         env.close()
     return _record(backend, motion, stage, beams, robots, 2, rate, steps, None, None,
-                   {**common, "ray_threads": 1, "threads": 1, "mode": "parallel_env"})
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "parallel_env"}, windows)
 
 
 def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, queue) -> None:
@@ -250,16 +295,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--min-steps", type=int, default=20, help="at least this many steps per measurement")
     parser.add_argument("--max-time", type=float, default=4.0, help="stop a slow measurement after this (>= 2 steps)")
     parser.add_argument("--ray-threads", type=int, default=0, help="rayTestBatch numThreads (0: all cores)")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch intra-op threads of this process")
+    parser.add_argument("--torch-threads", type=int, default=0,
+                        help="torch intra-op threads of this process (0: all cores, as rayTestBatch's ray_threads=0; "
+                             "the targets are for one process on 2 cores)")
+    parser.add_argument("--repeats", type=int, default=REPEATS,
+                        help="timed windows per measurement; the record holds their median and each window's rate")
     args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error(f"--repeats: must be >= 1, got {args.repeats}")
 
-    torch.set_num_threads(args.torch_threads)
+    if args.torch_threads < 0:
+        parser.error(f"--torch-threads: must be >= 0 (0: all cores), got {args.torch_threads}")
+    torch.set_num_threads(args.torch_threads or os.cpu_count() or 1)
     min_time = args.min_time if args.min_time is not None else (0.3 if args.quick else 1.0)
     budget = (min_time, args.min_steps, max(args.max_time, min_time))
     asked = [b.strip() for b in args.backends.split(",") if b.strip()]
     backends = [b for b in asked if _available(b)]
     skipped = sorted(set(asked) - set(backends))
+    ceiling = empty_world_ray_ceiling() if "pybullet" in backends else None
+    if ceiling:
+        print(f"empty-world rayTestBatch ceiling now: {ceiling:,.0f} rays/s (performance.md: 2.5-2.8 M)", flush=True)
     common = {
+        "empty_world_rays_per_s": None if ceiling is None else round(ceiling),
+        "repeats": args.repeats,
         "ray_threads": args.ray_threads,
         "threads": args.ray_threads,
         "torch_threads": torch.get_num_threads(),

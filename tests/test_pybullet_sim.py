@@ -259,7 +259,10 @@ def test_bench_env_writes_the_required_fields(tmp_path):
     from tb3nav.recipes import bench_env
 
     budget = (0.02, 2, 0.5)
-    rec = bench_env.bench_single("pybullet", "kinematic", "1", 10, 2, budget, {"ray_threads": 0})
+    rec = bench_env.bench_single("pybullet", "kinematic", "1", 10, 2, budget, {"ray_threads": 0, "repeats": 3})
+    windows = rec["robot_steps_per_s_windows"]
+    assert len(windows) == 3 and sorted(windows)[1] == pytest.approx(rec["robot_steps_per_s"], abs=0.1)
+    assert bench_env.empty_world_ray_ceiling(rays=1000, repeats=2) > 1e4
     required = {"backend", "motion", "stage", "beams", "robots", "robot_steps_per_s", "scan_ms", "motion_ms",
                 "steps_measured", "processes", "vs_gazebo"}
     assert required <= rec.keys()

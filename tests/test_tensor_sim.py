@@ -266,6 +266,29 @@ def test_step_path_batched_like_single_robots():
     assert torch.equal(fixed.scan(), many.scan())
 
 
+def test_range_min_test_is_skipped_only_where_no_surface_is_that_near(monkeypatch):
+    # A thin box 0.03 m ahead of one robot: only the range_min test rejects its face (the ray starts beyond the
+    # box). Chunks without such a robot skip that test; the ranges must not change, chunk by chunk.
+    import tb3nav.envs.tensor_sim as tensor_sim
+
+    thin = Box("thin", (0.055, 0.0), (0.05, 1.0, 0.5), 0.0, 0.25)
+    gen = torch.Generator().manual_seed(3)
+    far = torch.stack([torch.zeros(30, dtype=F64) - 1.5, torch.rand(30, generator=gen, dtype=F64) - 0.5,
+                       6.28 * torch.rand(30, generator=gen, dtype=F64)], -1)
+    poses = torch.cat([far[:15], torch.tensor([_pose_with_lidar_at(0.0, 0.0, 0.0)], dtype=F64), far[15:]])
+    calls = []
+    real = tensor_sim._nearest_hits_impl
+    monkeypatch.setattr(tensor_sim, "_nearest_hits_impl",
+                        lambda *a: calls.append(a[2] is not None) or real(*a))
+    trimmed = _sim(_stage(thin), poses, chunk_elements=2000)
+    got = trimmed.scan()
+    assert True in calls and False in calls  # both kinds of chunk ran
+    fixed = _sim(_stage(thin), poses, chunk_elements=2000)
+    fixed.trim_candidate_lists = False  # tests range_min in every chunk
+    assert torch.equal(got, fixed.scan())
+    assert float(got[15, 0]) == pytest.approx(2.35, abs=1e-5)  # the thin box's face is not seen
+
+
 @pytest.mark.parametrize(
     "device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no GPU"))]
 )

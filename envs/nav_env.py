@@ -83,6 +83,10 @@ class NavEnvConfig:
         timeout: ``truncate`` (default: a timeout is not a terminal state) or ``terminate`` (the study's).
         real_time: pace each step to 0.15 s of wall clock (6.67 Hz), as the study's Gazebo loop ran.
         ray_threads: ``numThreads`` of PyBullet's ``rayTestBatch`` (0: all cores).
+        sim_processes: ``pybullet`` only: split the robots over this many worker processes, each with its own
+            PyBullet client casting serially (:class:`tb3nav.envs.sharded_sim.ShardedSimulator`; pybullet holds the
+            GIL, so a second core needs a second process). The env itself stays one object in this process, so
+            everything else (seeding included) is unchanged. 1: no workers.
         device: torch device of the env's tensors (``tensor`` backend: where it computes).
     """
 
@@ -103,6 +107,7 @@ class NavEnvConfig:
     timeout: str = "truncate"
     real_time: bool = False
     ray_threads: int = 0
+    sim_processes: int = 1
     device: str = "cpu"
 
     def validate(self) -> "NavEnvConfig":
@@ -129,11 +134,29 @@ class NavEnvConfig:
             raise ValueError(f"env.lidar_noise_std: must be >= 0, got {self.lidar_noise_std!r}")
         if self.ray_threads < 0:
             raise ValueError(f"env.ray_threads: must be >= 0, got {self.ray_threads!r}")
+        if int(self.sim_processes) != self.sim_processes or not 1 <= self.sim_processes <= self.num_robots:
+            raise ValueError(
+                f"env.sim_processes: must be an integer in [1, num_robots={self.num_robots}], got {self.sim_processes!r}"
+            )
+        if self.sim_processes > 1 and self.backend != "pybullet":
+            raise ValueError(f"env.sim_processes: only the 'pybullet' backend runs in worker processes, got "
+                             f"{self.sim_processes} with backend {self.backend!r} (use 1)")
         return self
 
 
 def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> NavSimulator:
     """Build the backend ``config.backend`` for ``stage`` casting ``angles``."""
+    if config.backend == "pybullet" and config.sim_processes > 1:
+        from tb3nav.envs.sharded_sim import ShardedSimulator
+
+        return ShardedSimulator(
+            stage,
+            config.num_robots,
+            angles,
+            processes=int(config.sim_processes),
+            motion=config.motion,
+            physics_dt=config.physics_dt,
+        )
     if config.backend == "pybullet":
         from tb3nav.envs.pybullet_sim import PyBulletSimulator
 

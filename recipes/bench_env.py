@@ -10,7 +10,8 @@ Writes a JSON list of records, one per (backend, motion, stage, beams, robots[, 
 step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine
 reads slower). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``;
 kinematic 360 beams at N = 32 also over two processes (:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
-``ParallelEnv`` of two batched envs of N/2 robots, and two plain processes: PyBullet holds the GIL, so a second core
+``ParallelEnv`` of two batched envs of N/2 robots; one env whose simulator is split over two worker processes,
+``env.sim_processes=2``, also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core
 needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
 N up to 4096 on stages 4 and 6. Each measurement runs for a time budget (``--min-time``, at least ``--min-steps``
 steps, at most ``--max-time``), so the full grid takes a few minutes and ``--quick`` well under one.
@@ -208,6 +209,19 @@ def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -
                    {**common, "ray_threads": 1, "threads": 1, "mode": "parallel_env"}, windows)
 
 
+def bench_sharded_sim(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """One env in this process whose PyBullet robots live in two worker processes
+    (``env.sim_processes=2``, :class:`tb3nav.envs.sharded_sim.ShardedSimulator`)."""
+    cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion, sim_processes=2)
+    env = TurtleBot3NavEnv(cfg, seed=0)
+    try:
+        rate, steps, _, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
+    finally:
+        env.close()
+    return _record(backend, motion, stage, beams, robots, 2, rate, steps, None, None,
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "sharded_sim"}, windows)
+
+
 def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, queue) -> None:
     torch.set_num_threads(1)
     env = TurtleBot3NavEnv(cfg, seed=seed)
@@ -264,6 +278,8 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
                 for n in robots:
                     jobs.append((bench_single, "pybullet", motion, "4", beams, n))
         jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
+        jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
+        jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))
         jobs.append((bench_two_raw_processes, "pybullet", "kinematic", "4", 360, 32))
     if "tensor" in backends:
         robots = (32, 1024) if quick else (1, 8, 32, 128, 512, 1024, 4096)

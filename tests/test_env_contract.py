@@ -14,7 +14,8 @@ from torchrl.envs.utils import check_env_specs
 
 import tb3nav.envs  # noqa: F401  (registers the Gymnasium ids)
 from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv, make_env
-from tb3nav.envs.stages import known_stages
+from tb3nav.envs.simulator import beam_angles
+from tb3nav.envs.stages import known_stages, load_stage
 
 BACKENDS = ["pybullet", "tensor"]
 
@@ -291,3 +292,54 @@ def test_parallel_env_splits_robots_over_processes():
     finally:
         env.close()
         twin.close()
+
+
+def test_sharded_simulator_steps_exactly_like_one_process():
+    """sim_processes=2: the robots' PyBullet worlds live in two worker processes, the env in this one; the same seed
+    gives the same observations, rewards and outcomes as sim_processes=1, step for step (kinematic: bit for bit),
+    through partial resets. Bad values are clear errors naming the field."""
+    with pytest.raises(ValueError, match="env.sim_processes"):
+        NavEnvConfig(num_robots=2, sim_processes=3).validate()
+    with pytest.raises(ValueError, match="env.sim_processes: only the 'pybullet' backend"):
+        NavEnvConfig(num_robots=4, sim_processes=2, backend="tensor").validate()
+    cfg = NavEnvConfig(stage="2", num_robots=5, beams=360, max_steps=6)
+    one, two = make_env(cfg, seed=3), make_env(dataclasses.replace(cfg, sim_processes=2), seed=3)
+    try:
+        assert type(two.sim).__name__ == "ShardedSimulator" and two.sim.bounds == [(0, 3), (3, 5)]
+        td_one, td_two = one.reset(), two.reset()
+        assert torch.equal(td_one["observation"], td_two["observation"])
+        gen = torch.Generator().manual_seed(1)
+        ended = 0
+        for _ in range(14):
+            action = torch.rand(5, 2, generator=gen) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+            td_one["action"], td_two["action"] = action, action.clone()
+            out_one, td_one = one.step_and_maybe_reset(td_one)
+            out_two, td_two = two.step_and_maybe_reset(td_two)
+            for key in ("observation", "reward", "terminated", "truncated", "collision"):
+                assert torch.equal(out_one["next", key], out_two["next", key]), key
+            assert torch.equal(one.poses(), two.poses())
+            ended += int(out_one["next", "done"].sum())
+        assert ended >= 5  # the step limit of 6 forces partial resets
+        assert torch.equal(one.sim.in_contact(), two.sim.in_contact())
+    finally:
+        one.close()
+        two.close()
+    two.close()  # idempotent
+
+
+def test_sharded_simulator_reports_worker_errors():
+    from tb3nav.envs.sharded_sim import ShardedSimulator, shard_bounds
+
+    assert shard_bounds(7, 3) == [(0, 3), (3, 5), (5, 7)]
+    with pytest.raises(ValueError, match="env.sim_processes"):
+        ShardedSimulator(load_stage("1"), 1, beam_angles(10)[0], processes=2)
+    sim = ShardedSimulator(load_stage("1"), 2, beam_angles(10)[0], processes=2, motion="kinematic")
+    try:
+        with pytest.raises(ValueError, match="advance: linear and angular must hold 2 values"):
+            sim.advance(torch.zeros(3), torch.zeros(3), 0.15)
+        with pytest.raises(RuntimeError, match="shard 1"):  # a failure inside a worker comes back with its traceback
+            sim._broadcast("no_such_command")
+        sim.advance(torch.full((2,), 0.2), torch.zeros(2), 0.15)  # still usable afterwards
+        assert sim.poses()[:, 0].tolist() == pytest.approx([load_stage("1").start_pose[0] + 0.03] * 2)
+    finally:
+        sim.close()

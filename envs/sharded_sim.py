@@ -1,0 +1,271 @@
+"""PyBullet robots sharded over worker processes, behind the one-process simulator interface.
+
+pybullet holds the GIL for the whole of ``rayTestBatch`` and ``stepSimulation``, so a second core needs a second
+process (shared/notes/performance.md: a second process gives 1.7-2.0x, a thread nothing). TorchRL's ``ParallelEnv``
+(:mod:`tb3nav.envs.parallel`) puts whole envs in the workers and pays for it with a copy of every tensordict through
+shared memory and its generic bookkeeping in the parent on every step. This module splits one level lower: the
+env stays one :class:`~tb3nav.envs.nav_env.TurtleBot3NavEnv` in the parent (goals, rewards, noise, resets, seeding:
+unchanged and in one place), and only its simulator is split. Each worker process owns a
+:class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator` of a contiguous slice of the robots (its own ``DIRECT``
+client, serial ray casts) and reads and writes its rows of shared-memory tensors; a command is one short message
+over a pipe each way.
+
+:meth:`ShardedSimulator.advance` only starts the work: every worker moves its robots and then casts their scan and
+computes their clearance right away, since the env reads both after every step; :meth:`poses`, :meth:`scan` and
+:meth:`clearance` wait for it. The parent blocks on the pipes while it waits (no polling), so the workers get both
+cores. Every robot is independent, so the results are those of one :class:`PyBulletSimulator` of all N robots
+(kinematic motion: bit for bit, tested).
+
+Example:
+    >>> from tb3nav.envs.stages import load_stage
+    >>> from tb3nav.envs.simulator import beam_angles
+    >>> sim = ShardedSimulator(load_stage("4"), 32, beam_angles(360)[0], processes=2)
+    >>> sim.advance(torch.full((32,), 0.2), torch.zeros(32), 0.15)
+    >>> sim.scan().shape
+    torch.Size([32, 360])
+    >>> sim.close()
+"""
+
+from __future__ import annotations
+
+import math
+import traceback
+
+import torch
+import torch.multiprocessing as mp
+
+from tb3nav.envs.simulator import NavSimulator
+from tb3nav.envs.stages import Stage
+
+__all__ = ["ShardedSimulator", "shard_bounds"]
+
+#: seconds to wait for a worker's reply before calling it dead (building a world of 64 robots takes ~2 s).
+REPLY_TIMEOUT = 120.0
+
+
+def shard_bounds(num_robots: int, processes: int) -> list[tuple[int, int]]:
+    """Contiguous ``[start, stop)`` robot ranges of ``processes`` shards, sizes differing by at most one."""
+    base, extra = divmod(num_robots, processes)
+    bounds, start = [], 0
+    for i in range(processes):
+        stop = start + base + (1 if i < extra else 0)
+        bounds.append((start, stop))
+        start = stop
+    return bounds
+
+
+def _worker(conn, stage: Stage, bounds: tuple[int, int], beam_angles: torch.Tensor, sim_kwargs: dict,
+            shared: dict[str, torch.Tensor]) -> None:
+    """One shard: a PyBulletSimulator of robots ``bounds`` serving the parent's commands until ``close``."""
+    from tb3nav.envs.pybullet_sim import PyBulletSimulator
+
+    torch.set_num_threads(1)
+    start, stop = bounds
+    rows = slice(start, stop)
+    sim = None
+    try:
+        sim = PyBulletSimulator(stage, stop - start, beam_angles, **sim_kwargs)
+        shared["poses"][rows] = sim.poses()
+        conn.send(("ok", None))
+        while True:
+            command, payload = conn.recv()
+            if command == "close":
+                conn.send(("ok", None))
+                return
+            try:
+                if command == "advance":  # move, then what the env reads next: poses, scan, clearance
+                    sim.advance(shared["linear"][rows], shared["angular"][rows], payload)
+                    shared["poses"][rows] = sim.poses()
+                    shared["ranges"][rows] = sim.scan()
+                    shared["clearance"][rows] = sim.clearance()
+                elif command == "set_poses":
+                    local_ids, poses = payload
+                    sim.set_poses(local_ids, poses)
+                    shared["poses"][rows] = sim.poses()
+                elif command == "scan":
+                    shared["ranges"][rows] = sim.scan()
+                elif command == "clearance":
+                    shared["clearance"][rows] = sim.clearance()
+                elif command == "in_contact":
+                    shared["contact"][rows] = sim.in_contact()
+                else:
+                    raise ValueError(f"unknown command {command!r}")
+                conn.send(("ok", None))
+            except Exception:  # noqa: BLE001 - reported to the parent, which raises it
+                conn.send(("error", traceback.format_exc()))
+    except (EOFError, KeyboardInterrupt):  # the parent went away
+        return
+    except Exception:  # noqa: BLE001 - a failed build is reported, then the worker ends
+        try:
+            conn.send(("error", traceback.format_exc()))
+        except (BrokenPipeError, OSError):
+            pass
+    finally:
+        if sim is not None:
+            sim.close()
+
+
+class ShardedSimulator(NavSimulator):
+    """N PyBullet robots split over ``processes`` worker processes; the same interface and results as one
+    :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator` of all N.
+
+    Args:
+        stage: the stage every copy holds.
+        num_robots: N >= processes.
+        beam_angles: ``[B]`` angles (rad, relative to the heading) of the rays :meth:`scan` casts.
+        processes: worker processes, >= 1 (each casts its rays serially: ``ray_threads`` is 1 there).
+        motion, physics_dt: as for :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator`.
+
+    The workers start with the ``spawn`` method (a fresh interpreter each, no forked PyBullet state), so building
+    one takes a few seconds, and a script that builds one must guard its entry point with
+    ``if __name__ == "__main__":`` (spawn re-imports it). :meth:`close` (or garbage collection) stops them.
+    Measured on the 2-core VM, same run (N = 32, 360 beams, stage 4): 1.16x the one-process env's robot-steps/s
+    kinematic and 1.38x dynamic; two processes of 16 robots each cast their scans at about 1.6-1.8x one.
+    """
+
+    def __init__(self, stage: Stage, num_robots: int, beam_angles: torch.Tensor, *, processes: int = 2,
+                 motion: str = "kinematic", physics_dt: float = 1.0 / 60.0, device: str | torch.device = "cpu"):
+        self._conns: list = []
+        self._workers: list = []
+        self._pending = False
+        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
+            raise ValueError(f"env.sim_processes: must be an int >= 1, got {processes!r}")
+        if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < processes:
+            raise ValueError(
+                f"env.sim_processes: {processes} processes need at least as many robots, got num_robots={num_robots!r}"
+            )
+        if torch.device(device).type != "cpu":
+            raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
+        super().__init__(stage, num_robots, beam_angles, device="cpu")
+        self.processes = processes
+        self.motion = motion
+        self.clearance_cap = float(self.facts.lidar_range_max)  # what PyBulletSimulator reports up to
+        self.bounds = shard_bounds(num_robots, processes)
+        n, b = num_robots, self.beam_angles.numel()
+        self._shared = {
+            "linear": torch.zeros(n, dtype=torch.float64),
+            "angular": torch.zeros(n, dtype=torch.float64),
+            "poses": torch.zeros(n, 3, dtype=torch.float64),
+            "ranges": torch.zeros(n, b, dtype=torch.float32),
+            "clearance": torch.zeros(n, dtype=torch.float64),
+            "contact": torch.zeros(n, dtype=torch.bool),
+        }
+        for tensor in self._shared.values():
+            tensor.share_memory_()
+        self._fresh: set[str] = set()  # shared results valid for the current poses
+        sim_kwargs = {"motion": motion, "physics_dt": physics_dt, "ray_threads": 1}
+        ctx = mp.get_context("spawn")
+        for bounds in self.bounds:
+            parent, child = ctx.Pipe()
+            worker = ctx.Process(target=_worker, daemon=True,
+                                 args=(child, stage, bounds, self.beam_angles.clone(), sim_kwargs, self._shared))
+            worker.start()
+            child.close()
+            self._conns.append(parent)
+            self._workers.append(worker)
+        self._wait(self._conns)  # every world built (or the first build error raised)
+        self._fresh = {"poses"}
+
+    # ------------------------------------------------------------------ plumbing
+    def _wait(self, conns) -> None:
+        errors = []
+        for i, conn in enumerate(conns):
+            if not conn.poll(REPLY_TIMEOUT):
+                errors.append(f"shard {i}: no reply within {REPLY_TIMEOUT:.0f} s")
+                continue
+            try:
+                status, message = conn.recv()
+            except EOFError:
+                errors.append(f"shard {i}: worker process died (exit code {self._workers[i].exitcode})")
+                continue
+            if status != "ok":
+                errors.append(f"shard {i}:\n{message}")
+        self._pending = False
+        if errors:
+            raise RuntimeError("ShardedSimulator worker failed: " + "\n".join(errors))
+
+    def _finish(self) -> None:
+        if self._pending:
+            self._wait(self._conns)
+
+    def _broadcast(self, command: str, payload=None) -> None:
+        self._finish()
+        for conn in self._conns:
+            conn.send((command, payload))
+        self._wait(self._conns)
+
+    # ------------------------------------------------------------------ NavSimulator
+    def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
+        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
+        poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
+        if ids.numel() != poses.shape[0]:
+            raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
+        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
+            raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
+        self._finish()
+        busy = []
+        for conn, (start, stop) in zip(self._conns, self.bounds):
+            mine = (ids >= start) & (ids < stop)
+            if bool(mine.any()):
+                conn.send(("set_poses", (ids[mine] - start, poses[mine].clone())))
+                busy.append(conn)
+        self._wait(busy)
+        if busy:
+            self._fresh = {"poses"}
+
+    def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
+        linear = torch.as_tensor(linear, dtype=torch.float64).reshape(-1)
+        angular = torch.as_tensor(angular, dtype=torch.float64).reshape(-1)
+        if linear.numel() != self.num_robots or angular.numel() != self.num_robots:
+            raise ValueError(
+                f"advance: linear and angular must hold {self.num_robots} values, got {linear.numel()} and "
+                f"{angular.numel()}"
+            )
+        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
+        self._finish()
+        self._shared["linear"].copy_(linear)
+        self._shared["angular"].copy_(angular)
+        for conn in self._conns:
+            conn.send(("advance", float(duration)))
+        self._pending = True  # poses(), scan() and clearance() wait for it
+        self._fresh = {"poses", "scan", "clearance"}
+
+    def _result(self, key: str, command: str) -> torch.Tensor:
+        self._finish()
+        if key not in self._fresh:
+            self._broadcast(command)
+            self._fresh.add(key)
+        return self._shared[{"scan": "ranges"}.get(key, key)].clone()
+
+    def poses(self) -> torch.Tensor:
+        self._finish()
+        return self._shared["poses"].clone()
+
+    def scan(self) -> torch.Tensor:
+        return self._result("scan", "scan")
+
+    def clearance(self) -> torch.Tensor:
+        return self._result("clearance", "clearance")
+
+    def in_contact(self) -> torch.Tensor:
+        self._broadcast("in_contact")
+        return self._shared["contact"].clone()
+
+    def close(self) -> None:
+        conns, workers = getattr(self, "_conns", []), getattr(self, "_workers", [])
+        for conn in conns:
+            try:
+                if self._pending:
+                    conn.poll(REPLY_TIMEOUT) and conn.recv()
+                conn.send(("close", None))
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+        self._pending = False
+        for worker in workers:
+            worker.join(timeout=10)
+            if worker.is_alive():  # pragma: no cover - a stuck worker
+                worker.terminate()
+        for conn in conns:
+            conn.close()
+        self._conns, self._workers = [], []

@@ -56,7 +56,7 @@ _FAR = 1.0e6
 #: the largest footprint growth ``_contact`` supports (the near-box lists are built for it).
 MAX_CONTACT_MARGIN = 0.01
 #: default ray-casting chunk (elements of one float32 temporary) on CPU and on a GPU.
-CPU_CHUNK_ELEMENTS = 1 << 16
+CPU_CHUNK_ELEMENTS = 1 << 17  # per intra-op thread: best of 2^14..2^22 at 1 and 2 threads, 10 and 360 beams (measured)
 GPU_CHUNK_ELEMENTS = 1 << 27
 #: scale that turns a failed hit condition (a negative margin, metres or 1/metres) into a huge negative 1/range;
 #: a miss passing within about 1e-10 m of an edge's end can read as a hit: far below float32 resolution.

@@ -106,7 +106,8 @@ def empty_world_ray_ceiling(rays: int = 11_520, repeats: int = 15) -> float:
     """Rays per second of ``rayTestBatch`` in an empty PyBullet world (one serial call of ``rays`` rays, the size of a
     360-beam scan of 32 robots; median of ``repeats``): what the shared machine allows at this moment, since the ray
     API's per-ray overhead of building the result tuples dominates there. shared/notes/performance.md measured 2.5-2.8
-    million rays/s on these machines; records carry this figure so that runs on a slower or faster VM compare."""
+    million rays/s on these machines; every record carries this figure, measured just before it, so that runs on a
+    slower or faster moment of the VM compare."""
     import gc
 
     import numpy as np
@@ -328,11 +329,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     asked = [b.strip() for b in args.backends.split(",") if b.strip()]
     backends = [b for b in asked if _available(b)]
     skipped = sorted(set(asked) - set(backends))
-    ceiling = empty_world_ray_ceiling() if "pybullet" in backends else None
-    if ceiling:
-        print(f"empty-world rayTestBatch ceiling now: {ceiling:,.0f} rays/s (performance.md: 2.5-2.8 M)", flush=True)
     common = {
-        "empty_world_rays_per_s": None if ceiling is None else round(ceiling),
         "repeats": args.repeats,
         "ray_threads": args.ray_threads,
         "threads": args.ray_threads,
@@ -344,17 +341,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     records = []
     header = f"{'backend':9} {'motion':9} {'st':>2} {'beams':>5} {'N':>5} {'proc':>4} {'robot-steps/s':>13} " \
-             f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5}"
+             f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5} {'ceiling':>7}"
     print(header, flush=True)
     for fn, backend, motion, stage, beams, robots in grid(args.quick, backends):
-        rec = fn(backend, motion, stage, beams, robots, budget, common)
+        # the machine's speed right now (it drifts): the empty-world ray ceiling, just before each measurement
+        ceiling = empty_world_ray_ceiling(repeats=7) if _available("pybullet") else None
+        rec = fn(backend, motion, stage, beams, robots, budget,
+                 {**common, "empty_world_rays_per_s": None if ceiling is None else round(ceiling)})
         records.append(rec)
         scan = "-" if rec["scan_ms"] is None else f"{rec['scan_ms']:.3f}"
         mot = "-" if rec["motion_ms"] is None else f"{rec['motion_ms']:.3f}"
         cpu = "-" if rec["robot_steps_per_cpu_s"] is None else f"{rec['robot_steps_per_cpu_s']:,.0f}"
         print(f"{backend:9} {motion:9} {stage:>2} {beams:>5} {robots:>5} {rec['processes']:>4} "
               f"{rec['robot_steps_per_s']:>13,.0f} {cpu:>10} {scan:>8} {mot:>9} {rec['vs_gazebo']:>9,.0f} "
-              f"{rec['load_avg_1min']:>5}", flush=True)
+              f"{rec['load_avg_1min']:>5} {'-' if ceiling is None else f'{ceiling / 1e6:.2f}M':>7}", flush=True)
     if skipped:
         print(f"skipped backends that do not import: {', '.join(skipped)}", flush=True)
 

@@ -415,12 +415,7 @@ class PyBulletSimulator(NavSimulator):
 
     # ------------------------------------------------------------------ NavSimulator
     def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
-        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
-        poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
-        if ids.numel() != poses.shape[0]:
-            raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
-        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
-            raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
+        ids, poses = self._checked_poses(ids, poses)
         yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
         poses = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
         self._poses[ids] = poses
@@ -448,15 +443,7 @@ class PyBulletSimulator(NavSimulator):
             p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
-        linear = torch.as_tensor(linear, dtype=torch.float64).reshape(-1)
-        angular = torch.as_tensor(angular, dtype=torch.float64).reshape(-1)
-        if linear.numel() != self.num_robots or angular.numel() != self.num_robots:
-            raise ValueError(
-                f"advance: linear and angular must hold {self.num_robots} values, got {linear.numel()} and "
-                f"{angular.numel()}"
-            )
-        if not duration > 0:
-            raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
+        linear, angular = self._checked_velocities(linear, angular, duration)
         self._clearance_cache = None
         if self.motion == "kinematic":
             self._poses = unicycle_step(self._poses, linear, angular, float(duration))

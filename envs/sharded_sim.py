@@ -28,7 +28,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 import traceback
 
 import torch
@@ -196,12 +195,7 @@ class ShardedSimulator(NavSimulator):
 
     # ------------------------------------------------------------------ NavSimulator
     def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
-        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
-        poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
-        if ids.numel() != poses.shape[0]:
-            raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
-        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
-            raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
+        ids, poses = self._checked_poses(ids, poses)
         self._finish()
         busy = []
         for conn, (start, stop) in zip(self._conns, self.bounds):
@@ -214,15 +208,7 @@ class ShardedSimulator(NavSimulator):
             self._fresh = {"poses"}
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
-        linear = torch.as_tensor(linear, dtype=torch.float64).reshape(-1)
-        angular = torch.as_tensor(angular, dtype=torch.float64).reshape(-1)
-        if linear.numel() != self.num_robots or angular.numel() != self.num_robots:
-            raise ValueError(
-                f"advance: linear and angular must hold {self.num_robots} values, got {linear.numel()} and "
-                f"{angular.numel()}"
-            )
-        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-            raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
+        linear, angular = self._checked_velocities(linear, angular, duration)
         self._finish()
         self._shared["linear"].copy_(linear)
         self._shared["angular"].copy_(angular)

@@ -115,6 +115,31 @@ class NavSimulator(abc.ABC):
     def in_contact(self) -> torch.Tensor:
         """``[N]`` bool: the robot's collision shape touches or penetrates a wall or obstacle."""
 
+    def _checked_poses(self, ids, poses) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(ids [k] long, poses [k, 3] float64)`` on cpu for :meth:`set_poses`, or ``ValueError`` naming what is
+        wrong (count mismatch, an id outside ``[0, N)``)."""
+        ids = torch.as_tensor(ids, dtype=torch.long).reshape(-1)
+        poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
+        if ids.numel() != poses.shape[0]:
+            raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
+        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
+            raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
+        return ids, poses
+
+    def _checked_velocities(self, linear, angular, duration) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(linear [N], angular [N])`` float64 on cpu for :meth:`advance`, or ``ValueError`` for a wrong count or a
+        non-positive ``duration``."""
+        linear = torch.as_tensor(linear, dtype=torch.float64).reshape(-1)
+        angular = torch.as_tensor(angular, dtype=torch.float64).reshape(-1)
+        if linear.numel() != self.num_robots or angular.numel() != self.num_robots:
+            raise ValueError(
+                f"advance: linear and angular must hold {self.num_robots} values, got {linear.numel()} and "
+                f"{angular.numel()}"
+            )
+        if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+            raise ValueError(f"advance: duration must be > 0 s, got {duration!r}")
+        return linear, angular
+
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release simulator resources (PyBullet client, ...). Idempotent."""
 

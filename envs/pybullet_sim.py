@@ -267,8 +267,13 @@ class PyBulletSimulator(NavSimulator):
         self._client = p.connect(p.DIRECT)
         cid = self._client
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
+        # deterministicOverlappingPairs: Bullet otherwise orders contact pairs as its broad phase happens to hold them,
+        # which depends on every body in the world, and the solver's result depends on that order: a robot's dynamic
+        # trajectory then changed with N and with its copy's place (8 cm apart after 5 steps between a world of 4
+        # robots and one of 2, measured). Sorted pairs make each copy evolve alone (2e-11 m), at no measured cost.
         p.setPhysicsEngineParameter(
-            fixedTimeStep=self.physics_dt, numSolverIterations=SOLVER_ITERATIONS, physicsClientId=cid
+            fixedTimeStep=self.physics_dt, numSolverIterations=SOLVER_ITERATIONS, deterministicOverlappingPairs=1,
+            physicsClientId=cid,
         )
         self._build_world()
         self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)

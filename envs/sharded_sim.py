@@ -14,7 +14,8 @@ over a pipe each way.
 computes their clearance right away, since the env reads both after every step; :meth:`poses`, :meth:`scan` and
 :meth:`clearance` wait for it. The parent blocks on the pipes while it waits (no polling), so the workers get both
 cores. Every robot is independent, so the results are those of one :class:`PyBulletSimulator` of all N robots
-(kinematic motion: bit for bit, tested).
+(tested: kinematic bit for bit; dynamic within 1e-8 m, since PyBullet's contact pairs are sorted there and each
+copy's physics does not depend on the others).
 
 Example:
     >>> from tb3nav.envs.stages import load_stage

@@ -4,7 +4,9 @@ the simulator's LIDAR scan and motion alone.
     python -m tb3nav.recipes.bench_env [--quick] [--out results/bench_env.json] [--backends pybullet,tensor]
 
 Writes a JSON list of records, one per (backend, motion, stage, beams, robots[, processes]), each with
-``robot_steps_per_s`` (N robots × env steps / wall time of ``step_and_maybe_reset`` with random actions),
+``robot_steps_per_s`` (N robots × env steps / wall time of ``step_and_maybe_reset`` with random actions: the median
+of ``--repeats`` timed windows, each window's rate in ``robot_steps_per_s_windows``), ``empty_world_rays_per_s`` (the
+machine's PyBullet ray ceiling measured just before the record: this VM's speed drifts by up to 2x),
 ``scan_ms`` / ``motion_ms`` / ``clearance_ms`` (one call of the simulator's ``scan()`` / ``advance()`` /
 ``clearance()``), ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per
 step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine

@@ -327,6 +327,27 @@ def test_sharded_simulator_steps_exactly_like_one_process():
     two.close()  # idempotent
 
 
+def test_sharded_simulator_dynamic_mode_matches_one_process():
+    from tb3nav.envs.pybullet_sim import PyBulletSimulator
+    from tb3nav.envs.sharded_sim import ShardedSimulator
+
+    ang = beam_angles(10)[0]
+    one = PyBulletSimulator(load_stage("1"), 3, ang, motion="dynamic")
+    two = ShardedSimulator(load_stage("1"), 3, ang, processes=2, motion="dynamic")
+    try:
+        gen = torch.Generator().manual_seed(2)
+        for _ in range(6):
+            linear = torch.rand(3, generator=gen, dtype=torch.float64) * 0.22
+            angular = (torch.rand(3, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+            one.advance(linear, angular, 0.15)
+            two.advance(linear, angular, 0.15)
+            assert torch.allclose(one.poses(), two.poses(), atol=1e-8, rtol=0)
+            assert torch.allclose(one.scan(), two.scan(), atol=1e-5, rtol=0)
+    finally:
+        one.close()
+        two.close()
+
+
 def test_sharded_simulator_reports_worker_errors():
     from tb3nav.envs.sharded_sim import ShardedSimulator, shard_bounds
 

@@ -194,6 +194,28 @@ def test_many_robots_scan_like_each_alone():
         alone.close()
 
 
+def test_dynamic_robots_move_as_if_alone_in_their_world():
+    """Each copy's physics is independent of the others' (sorted contact pairs: deterministicOverlappingPairs), so a
+    robot's dynamic trajectory does not depend on N, on its copy's place or on a split over processes. Without the
+    sorting, robots 2 and 3 of a world of 4 drifted 8 cm from the same two robots alone in 5 steps."""
+    ang = beam_angles(10)[0]
+    four = PyBulletSimulator(load_stage("1"), 4, ang, motion="dynamic")
+    two = PyBulletSimulator(load_stage("1"), 2, ang, motion="dynamic")
+    try:
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(8):
+            linear = torch.rand(4, generator=gen, dtype=torch.float64) * 0.22
+            angular = (torch.rand(4, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+            four.advance(linear, angular, 0.15)
+            two.advance(linear[2:], angular[2:], 0.15)
+        assert float((four.poses()[2:] - two.poses()).abs().max()) < 1e-8
+        start = torch.tensor(load_stage("1").start_pose[:2], dtype=torch.float64)
+        assert float((four.poses()[2:, :2] - start).norm(dim=-1).min()) > 0.05  # they did move
+    finally:
+        four.close()
+        two.close()
+
+
 def test_stage6_free_walls_restored_after_push():
     stage = load_stage("6")
     wall = next(b for b in stage.dynamic_boxes if b.name == "inner_wall_1")  # 1.0 x 0.15 at (-1.5, 1.0), yaw 0

@@ -127,7 +127,7 @@ class ShardedSimulator(NavSimulator):
                  motion: str = "kinematic", physics_dt: float = 1.0 / 60.0, device: str | torch.device = "cpu"):
         self._conns: list = []
         self._workers: list = []
-        self._pending = False
+        self._pending: list = []  # pipes owing a reply to the last command sent on them
         if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
             raise ValueError(f"env.sim_processes: must be an int >= 1, got {processes!r}")
         if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < processes:
@@ -180,13 +180,13 @@ class ShardedSimulator(NavSimulator):
                 continue
             if status != "ok":
                 errors.append(f"shard {i}:\n{message}")
-        self._pending = False
         if errors:
             raise RuntimeError("ShardedSimulator worker failed: " + "\n".join(errors))
 
     def _finish(self) -> None:
-        if self._pending:
-            self._wait(self._conns)
+        pending, self._pending = self._pending, []
+        if pending:
+            self._wait(pending)
 
     def _broadcast(self, command: str, payload=None) -> None:
         self._finish()
@@ -204,7 +204,8 @@ class ShardedSimulator(NavSimulator):
             if bool(mine.any()):
                 conn.send(("set_poses", (ids[mine] - start, poses[mine].clone())))
                 busy.append(conn)
-        self._wait(busy)
+        # no wait here: the env's reset reads nothing back, and the next command or read waits for these replies
+        self._pending = busy
         if busy:
             self._fresh = {"poses"}
 
@@ -215,7 +216,7 @@ class ShardedSimulator(NavSimulator):
         self._shared["angular"].copy_(angular)
         for conn in self._conns:
             conn.send(("advance", float(duration)))
-        self._pending = True  # poses(), scan() and clearance() wait for it
+        self._pending = list(self._conns)  # poses(), scan() and clearance() wait for it
         self._fresh = {"poses", "scan", "clearance"}
 
     def _result(self, key: str, command: str) -> torch.Tensor:
@@ -241,14 +242,14 @@ class ShardedSimulator(NavSimulator):
 
     def close(self) -> None:
         conns, workers = getattr(self, "_conns", []), getattr(self, "_workers", [])
+        pending, self._pending = getattr(self, "_pending", []), []
         for conn in conns:
             try:
-                if self._pending:
+                if conn in pending:
                     conn.poll(REPLY_TIMEOUT) and conn.recv()
                 conn.send(("close", None))
             except (BrokenPipeError, EOFError, OSError):
                 pass
-        self._pending = False
         for worker in workers:
             worker.join(timeout=10)
             if worker.is_alive():  # pragma: no cover - a stuck worker

@@ -135,9 +135,8 @@ class NavEnvConfig:
         if self.ray_threads < 0:
             raise ValueError(f"env.ray_threads: must be >= 0, got {self.ray_threads!r}")
         if int(self.sim_processes) != self.sim_processes or not 1 <= self.sim_processes <= self.num_robots:
-            raise ValueError(
-                f"env.sim_processes: must be an integer in [1, num_robots={self.num_robots}], got {self.sim_processes!r}"
-            )
+            raise ValueError(f"env.sim_processes: must be an integer in [1, num_robots={self.num_robots}], "
+                             f"got {self.sim_processes!r}")
         if self.sim_processes > 1 and self.backend != "pybullet":
             raise ValueError(f"env.sim_processes: only the 'pybullet' backend runs in worker processes, got "
                              f"{self.sim_processes} with backend {self.backend!r} (use 1)")

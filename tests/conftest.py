@@ -28,6 +28,13 @@ from tb3nav.platform.algorithm import Algorithm
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
 
+
+def random_body_velocities(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(linear [n], angular [n])`` float64, uniform over the Burger's limits (0..0.22 m/s, +-2.84 rad/s)."""
+    linear = torch.rand(n, generator=gen, dtype=torch.float64) * 0.22
+    angular = (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+    return linear, angular
+
 # Tests never reach the network and never pay for a wandb service unless a test asks for it.
 os.environ.setdefault("WANDB_MODE", "disabled")
 os.environ.setdefault("RL_WARNINGS", "0")

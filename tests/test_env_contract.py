@@ -13,6 +13,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import tb3nav.envs  # noqa: F401  (registers the Gymnasium ids)
+from conftest import random_body_velocities
 from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv, make_env
 from tb3nav.envs.simulator import beam_angles
 from tb3nav.envs.stages import known_stages, load_stage
@@ -337,8 +338,7 @@ def test_sharded_simulator_dynamic_mode_matches_one_process():
     try:
         gen = torch.Generator().manual_seed(2)
         for _ in range(6):
-            linear = torch.rand(3, generator=gen, dtype=torch.float64) * 0.22
-            angular = (torch.rand(3, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+            linear, angular = random_body_velocities(3, gen)
             one.advance(linear, angular, 0.15)
             two.advance(linear, angular, 0.15)
             assert torch.allclose(one.poses(), two.poses(), atol=1e-8, rtol=0)

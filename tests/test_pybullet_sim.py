@@ -8,6 +8,7 @@ import pybullet as p
 import pytest
 import torch
 
+from conftest import random_body_velocities
 from tb3nav.envs.pybullet_sim import MAX_RAYS_PER_CALL, PyBulletSimulator
 from tb3nav.envs.simulator import beam_angles, gazebo_beam_angles
 from tb3nav.envs.stages import load_stage, robot_facts
@@ -204,8 +205,7 @@ def test_dynamic_robots_move_as_if_alone_in_their_world():
     try:
         gen = torch.Generator().manual_seed(0)
         for _ in range(8):
-            linear = torch.rand(4, generator=gen, dtype=torch.float64) * 0.22
-            angular = (torch.rand(4, generator=gen, dtype=torch.float64) * 2 - 1) * 2.84
+            linear, angular = random_body_velocities(4, gen)
             four.advance(linear, angular, 0.15)
             two.advance(linear[2:], angular[2:], 0.15)
         assert float((four.poses()[2:] - two.poses()).abs().max()) < 1e-8

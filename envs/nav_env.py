@@ -406,13 +406,10 @@ class TurtleBot3NavEnv(EnvBase):
         # A partial reset: only the masked rows are ever read. EnvBase.reset merges this output into its input with
         # ``where(~_reset, ...)`` (torchrl.envs.utils._update_during_reset), so every other row comes from the input
         # tensordict; they are left at zero here instead of being copied from the last step.
-        parts = []
-        for value in (lidar, goal, prev) if k else ():
-            full = torch.zeros(n, value.shape[-1], dtype=value.dtype, device=dev)
-            full[ids] = value
-            parts.append(full)
-        if not k:
-            parts = [torch.zeros(n, w, dtype=torch.float32, device=dev) for w in (self.config.beams, 2, 2)]
+        parts = [torch.zeros(n, width, dtype=torch.float32, device=dev) for width in (self.config.beams, 2, 2)]
+        if k:
+            for full, value in zip(parts, (lidar, goal, prev)):
+                full[ids] = value
         return self._pack(*parts, flags)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

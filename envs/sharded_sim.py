@@ -76,14 +76,14 @@ def _worker(conn, stage: Stage, bounds: tuple[int, int], beam_angles: torch.Tens
                 if command == "advance":  # move, then what the env reads next: poses, scan, clearance
                     sim.advance(shared["linear"][rows], shared["angular"][rows], payload)
                     shared["poses"][rows] = sim.poses()
-                    shared["ranges"][rows] = sim.scan()
+                    shared["scan"][rows] = sim.scan()
                     shared["clearance"][rows] = sim.clearance()
                 elif command == "set_poses":
                     local_ids, poses = payload
                     sim.set_poses(local_ids, poses)
                     shared["poses"][rows] = sim.poses()
                 elif command == "scan":
-                    shared["ranges"][rows] = sim.scan()
+                    shared["scan"][rows] = sim.scan()
                 elif command == "clearance":
                     shared["clearance"][rows] = sim.clearance()
                 elif command == "in_contact":
@@ -119,8 +119,9 @@ class ShardedSimulator(NavSimulator):
     The workers start with the ``spawn`` method (a fresh interpreter each, no forked PyBullet state), so building
     one takes a few seconds, and a script that builds one must guard its entry point with
     ``if __name__ == "__main__":`` (spawn re-imports it). :meth:`close` (or garbage collection) stops them.
-    Measured on the 2-core VM, same run (N = 32, 360 beams, stage 4): 1.16x the one-process env's robot-steps/s
-    kinematic and 1.38x dynamic; two processes of 16 robots each cast their scans at about 1.6-1.8x one.
+    Measured on the 2-core VM (N = 32, 360 beams, stage 4, results/bench_env_history/): 0.8-1.1x the one-process
+    env's robot-steps/s kinematic and 1.0-1.3x dynamic; two PyBullet processes side by side each run slower there
+    than one alone.
     """
 
     def __init__(self, stage: Stage, num_robots: int, beam_angles: torch.Tensor, *, processes: int = 2,
@@ -146,7 +147,7 @@ class ShardedSimulator(NavSimulator):
             "linear": torch.zeros(n, dtype=torch.float64),
             "angular": torch.zeros(n, dtype=torch.float64),
             "poses": torch.zeros(n, 3, dtype=torch.float64),
-            "ranges": torch.zeros(n, b, dtype=torch.float32),
+            "scan": torch.zeros(n, b, dtype=torch.float32),
             "clearance": torch.zeros(n, dtype=torch.float64),
             "contact": torch.zeros(n, dtype=torch.bool),
         }
@@ -169,7 +170,8 @@ class ShardedSimulator(NavSimulator):
     # ------------------------------------------------------------------ plumbing
     def _wait(self, conns) -> None:
         errors = []
-        for i, conn in enumerate(conns):
+        for conn in conns:
+            i = self._conns.index(conn)  # the shard's number (conns may be a subset)
             if not conn.poll(REPLY_TIMEOUT):
                 errors.append(f"shard {i}: no reply within {REPLY_TIMEOUT:.0f} s")
                 continue
@@ -219,22 +221,23 @@ class ShardedSimulator(NavSimulator):
         self._pending = list(self._conns)  # poses(), scan() and clearance() wait for it
         self._fresh = {"poses", "scan", "clearance"}
 
-    def _result(self, key: str, command: str) -> torch.Tensor:
+    def _result(self, key: str) -> torch.Tensor:
+        """The shared tensor ``key`` for the current poses, asking the workers for it if it is stale."""
         self._finish()
         if key not in self._fresh:
-            self._broadcast(command)
+            self._broadcast(key)
             self._fresh.add(key)
-        return self._shared[{"scan": "ranges"}.get(key, key)].clone()
+        return self._shared[key].clone()
 
     def poses(self) -> torch.Tensor:
         self._finish()
         return self._shared["poses"].clone()
 
     def scan(self) -> torch.Tensor:
-        return self._result("scan", "scan")
+        return self._result("scan")
 
     def clearance(self) -> torch.Tensor:
-        return self._result("clearance", "clearance")
+        return self._result("clearance")
 
     def in_contact(self) -> torch.Tensor:
         self._broadcast("in_contact")

@@ -331,13 +331,14 @@ class TensorSimulator(NavSimulator):
         """Exact planar distance from each LIDAR origin to the nearest obstacle surface, 0 inside one, capped at
         :attr:`clearance_cap`; computed once per pose update (the scan reads it too, see :meth:`_scan_rows`)."""
         if self._clearance_cache is None:
-            self._clearance_cache = self._clearance(self._poses)
+            ox, oy, _, _ = self._lidar_origins(self._poses)
+            self._clearance_cache = self._clearance(ox, oy, self._cells(ox, oy))
         return self._clearance_cache.clone()
 
-    def _clearance(self, poses: torch.Tensor) -> torch.Tensor:
-        ox, oy, _, _ = self._lidar_origins(poses)
+    def _clearance(self, ox: torch.Tensor, oy: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+        """The clearance of LIDAR origins ``(ox, oy)`` in culling-grid ``cells``."""
         # [N, 6, Kb]: one row gather from the per-cell table (advanced indexing of [M, 6] box rows costs 4x more)
-        boxes = torch.index_select(self._near_box_table, 0, self._cells(ox, oy))
+        boxes = torch.index_select(self._near_box_table, 0, cells)
         # signed: negative inside a box (depth), and inside anything the clearance is 0, as in the PyBullet backend
         dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes.unbind(1)).amin(1)
         if self.num_cylinders:
@@ -419,6 +420,8 @@ class TensorSimulator(NavSimulator):
         n, beams = poses.shape[0], self._cross_rhs.shape[1]
         order = None
         if self.trim_candidate_lists:
+            if poses is self._poses and self._clearance_cache is None:  # read below, and by the env this step
+                self._clearance_cache = self._clearance(ox, oy, cells)
             counts, order = torch.sort(self._ray_counts[cells], descending=True, stable=True)
             widths = counts.clamp_min(1).tolist()
             cells, ox, oy, c, s = cells[order], ox[order], oy[order], c[order], s[order]
@@ -457,10 +460,10 @@ class TensorSimulator(NavSimulator):
         if order is not None:
             # Hits nearer than range_min are possible only for a LIDAR within range_min of a surface (every hit
             # point lies on one): chunks free of such robots skip that test (same ranges, a quarter less work).
-            # The clearance is exact, and the env reads it this step anyway (cached).
+            # The clearance is exact, and the env reads it this step anyway (cached above).
             near = None  # None: test every chunk
             if poses is self._poses:
-                near = (self.clearance()[order] < self.range_min + NEAR_TEST_SLACK).tolist()
+                near = (self._clearance_cache[order] < self.range_min + NEAR_TEST_SLACK).tolist()
             best = torch.empty(n, beams, dtype=dt, device=c.device)
             i = 0
             while i < n:

@@ -202,27 +202,25 @@ def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -
     from tb3nav.envs.parallel import make_parallel_env
 
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion)
-    env = make_parallel_env(cfg, processes=2, seed=0)
-    try:
-        # the workers' CPU time is not this process's
-        rate, steps, _, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
-    finally:
-        env.close()
-    return _record(backend, motion, stage, beams, robots, 2, rate, steps, None, None,
-                   {**common, "ray_threads": 1, "threads": 1, "mode": "parallel_env"}, windows)
+    return _two_process_record(make_parallel_env(cfg, processes=2, seed=0), cfg, budget, common, "parallel_env")
 
 
 def bench_sharded_sim(backend, motion, stage, beams, robots, budget, common) -> dict:
     """One env in this process whose PyBullet robots live in two worker processes
     (``env.sim_processes=2``, :class:`tb3nav.envs.sharded_sim.ShardedSimulator`)."""
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion, sim_processes=2)
-    env = TurtleBot3NavEnv(cfg, seed=0)
+    return _two_process_record(TurtleBot3NavEnv(cfg, seed=0), cfg, budget, common, "sharded_sim")
+
+
+def _two_process_record(env, cfg: NavEnvConfig, budget, common, mode: str) -> dict:
+    """The record of an env whose work runs in two worker processes (closed here): their CPU time is not this
+    process's, so there is no per-CPU rate, and no simulator timings of this process."""
     try:
         rate, steps, _, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
     finally:
         env.close()
-    return _record(backend, motion, stage, beams, robots, 2, rate, steps, None, None,
-                   {**common, "ray_threads": 1, "threads": 1, "mode": "sharded_sim"}, windows)
+    return _record(cfg.backend, cfg.motion, cfg.stage, cfg.beams, cfg.num_robots, 2, rate, steps, None, None,
+                   {**common, "ray_threads": 1, "threads": 1, "mode": mode}, windows)
 
 
 def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, queue) -> None:

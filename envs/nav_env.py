@@ -52,6 +52,7 @@ _CHOICES: dict[str, tuple] = {
     "normalization": ("scaled", "tanh"),
     "collision_check": ("clearance", "paper"),
     "timeout": ("truncate", "terminate"),
+    "ray_api": ("auto", "c", "python"),
 }
 
 
@@ -83,6 +84,10 @@ class NavEnvConfig:
         timeout: ``truncate`` (default: a timeout is not a terminal state) or ``terminate`` (the study's).
         real_time: pace each step to 0.15 s of wall clock (6.67 Hz), as the study's Gazebo loop ran.
         ray_threads: ``numThreads`` of PyBullet's ``rayTestBatch`` (0: all cores).
+        ray_api: ``pybullet`` only: how the LIDAR's ray batches reach Bullet. ``auto`` (default): through Bullet's C
+            API where it is reachable (the command ``rayTestBatch`` sends, results read as one array, identical
+            values: :mod:`tb3nav.envs.bullet_rays`), else ``rayTestBatch``; ``c``: the C API or an error;
+            ``python``: ``rayTestBatch``.
         sim_processes: ``pybullet`` only: split the robots over this many worker processes, each with its own
             PyBullet client casting serially (:class:`tb3nav.envs.sharded_sim.ShardedSimulator`; pybullet holds the
             GIL, so a second core needs a second process). The env itself stays one object in this process, so
@@ -107,6 +112,7 @@ class NavEnvConfig:
     timeout: str = "truncate"
     real_time: bool = False
     ray_threads: int = 0
+    ray_api: str = "auto"
     sim_processes: int = 1
     device: str = "cpu"
 
@@ -155,6 +161,7 @@ def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> 
             processes=int(config.sim_processes),
             motion=config.motion,
             physics_dt=config.physics_dt,
+            ray_api=config.ray_api,
         )
     if config.backend == "pybullet":
         from tb3nav.envs.pybullet_sim import PyBulletSimulator
@@ -166,6 +173,7 @@ def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> 
             motion=config.motion,
             physics_dt=config.physics_dt,
             ray_threads=config.ray_threads,
+            ray_api=config.ray_api,
         )
     if config.backend == "tensor":
         if config.motion != "kinematic":

@@ -8,8 +8,11 @@ Built for speed along the lines measured on this project's 2-core machines (shar
 - Stage 6's 13 free-standing walls are separate dynamic bodies (1 kg, inertia from the stage data), restored to their
   initial pose whenever :meth:`set_poses` touches their copy.
 - **LIDAR** through ``rayTestBatch`` in calls of at most 16,383 rays (16,384 silently returns nothing), split by
-  whole robots, with C-contiguous float64 arrays, ``gc`` disabled around the call and ``np.fromiter`` for the hit
-  fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
+  whole robots, with C-contiguous float64 arrays. By default (``ray_api="auto"``) each batch goes to Bullet as the
+  very command ``rayTestBatch`` sends, through Bullet's C API, and the hit fractions are read as one array
+  (:mod:`tb3nav.envs.bullet_rays`): ``rayTestBatch`` itself builds ten Python objects per ray, serially, which was
+  about half of every ray's cost here; the results are bit-identical. With ``ray_api="python"`` (or where the C API is
+  not reachable) ``rayTestBatch`` is called, ``gc`` disabled around it and ``np.fromiter`` reading the fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
   shape (at most 0.110 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
   the filter only spares the narrow phase.
 - ``kinematic`` motion integrates :func:`~tb3nav.envs.simulator.unicycle_step` exactly and does **not** move robot
@@ -53,16 +56,23 @@ import json
 import math
 import numbers
 import operator
+import warnings
 from importlib import resources
 
 import numpy as np
 import pybullet as p
 import torch
 
+from tb3nav.envs.bullet_rays import batch_ray_caster
 from tb3nav.envs.simulator import NavSimulator, unicycle_step
 from tb3nav.envs.stages import Box, Stage
 
-__all__ = ["PyBulletSimulator", "MAX_RAYS_PER_CALL", "CYLINDER_SIDES"]
+__all__ = ["PyBulletSimulator", "MAX_RAYS_PER_CALL", "CYLINDER_SIDES", "RAY_APIS"]
+
+#: How the LIDAR's ray batches reach Bullet: ``c`` sends rayTestBatch's command through Bullet's C API and reads the
+#: fractions as an array (:mod:`tb3nav.envs.bullet_rays`: identical results, 1.5-2x faster rays measured at N = 32,
+#: 360 beams); ``python`` calls ``p.rayTestBatch``; ``auto`` takes ``c`` where it is reachable.
+RAY_APIS = ("auto", "c", "python")
 
 #: ``p.MAX_RAY_INTERSECTION_BATCH_SIZE`` says 16,384, but a batch of exactly 16,384 rays returns an empty tuple
 #: without an error (measured, performance.md): stay one below.
@@ -211,6 +221,9 @@ class PyBulletSimulator(NavSimulator):
             period is fixed. 1/60 s tracked the unicycle as well as 1/240 s; 1/30 s drifted in yaw (performance.md).
         ray_threads: ``numThreads`` of ``rayTestBatch``: 0 lets Bullet use all cores (calls under 1,024 rays are
             cast serially, as the worker's wake-up costs more than it saves there), 1 serial, k > 1 that many.
+        ray_api: ``"auto"`` (default), ``"c"`` or ``"python"``: how the ray batches reach Bullet (:data:`RAY_APIS`);
+            ``"c"`` raises where Bullet's C API cannot be reached, ``"auto"`` then warns and uses ``rayTestBatch``.
+            :attr:`ray_api` tells which one is in use.
         device: must be cpu (PyBullet's tensors live there).
 
     Poses are float64 ``[N, 3]`` (x, y, yaw) in the stage frame; scans float32 ``[N, B]``; both on cpu.
@@ -231,6 +244,7 @@ class PyBulletSimulator(NavSimulator):
         motion: str = "kinematic",
         physics_dt: float = 1.0 / 60.0,
         ray_threads: int = 0,
+        ray_api: str = "auto",
         device: str | torch.device = "cpu",
     ):
         self._client = None  # set first: close() (from __del__) must work even if validation fails below
@@ -240,6 +254,8 @@ class PyBulletSimulator(NavSimulator):
             raise ValueError(f"env.physics_dt: must be a number in (0, 0.05] seconds, got {physics_dt!r}")
         if isinstance(ray_threads, bool) or not isinstance(ray_threads, int) or ray_threads < 0:
             raise ValueError(f"env.ray_threads: must be an int >= 0 (0: all cores), got {ray_threads!r}")
+        if ray_api not in RAY_APIS:
+            raise ValueError(f"env.ray_api: {ray_api!r} is not one of {', '.join(map(repr, RAY_APIS))}")
         if torch.device(device).type != "cpu":
             raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
         if not isinstance(num_robots, numbers.Integral) or isinstance(num_robots, bool) or num_robots < 1:
@@ -276,6 +292,16 @@ class PyBulletSimulator(NavSimulator):
             physicsClientId=cid,
         )
         self._build_world()
+        self._caster, self.ray_api = None, "python"
+        if ray_api != "python":
+            self._caster, reason = batch_ray_caster(cid, _RAY_MASK)
+            if self._caster is None and ray_api == "c":
+                raise ValueError(f"env.ray_api: 'c' cannot reach Bullet's C API here ({reason}); use 'auto' or 'python'")
+            if self._caster is None:
+                warnings.warn(f"env.ray_api='auto': casting through rayTestBatch, Bullet's C API is not reachable "
+                              f"({reason}); the LIDAR is slower but identical", RuntimeWarning, stacklevel=2)
+            else:
+                self.ray_api = "c"
         self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)
         self._poses[:] = torch.tensor(stage.start_pose, dtype=torch.float64)
         self._poses[:, 2] = torch.atan2(torch.sin(self._poses[:, 2]), torch.cos(self._poses[:, 2]))
@@ -513,6 +539,9 @@ class PyBulletSimulator(NavSimulator):
                 threads = self.ray_threads
                 if threads == 0 and stop - start < SERIAL_RAY_BATCH:
                     threads = 1
+                if self._caster is not None:  # the same command, results read without Python tuples
+                    self._caster.cast(ray_from[start:stop], ray_to[start:stop], threads, out=fractions[start:stop])
+                    continue
                 hits = p.rayTestBatch(
                     ray_from[start:stop], ray_to[start:stop], numThreads=threads,
                     collisionFilterMask=_RAY_MASK, physicsClientId=self._client,

@@ -114,7 +114,7 @@ class ShardedSimulator(NavSimulator):
         num_robots: N >= processes.
         beam_angles: ``[B]`` angles (rad, relative to the heading) of the rays :meth:`scan` casts.
         processes: worker processes, >= 1 (each casts its rays serially: ``ray_threads`` is 1 there).
-        motion, physics_dt: as for :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator`.
+        motion, physics_dt, ray_api: as for :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator`.
 
     The workers start with the ``spawn`` method (a fresh interpreter each, no forked PyBullet state), so building
     one takes a few seconds, and a script that builds one must guard its entry point with
@@ -125,7 +125,8 @@ class ShardedSimulator(NavSimulator):
     """
 
     def __init__(self, stage: Stage, num_robots: int, beam_angles: torch.Tensor, *, processes: int = 2,
-                 motion: str = "kinematic", physics_dt: float = 1.0 / 60.0, device: str | torch.device = "cpu"):
+                 motion: str = "kinematic", physics_dt: float = 1.0 / 60.0, ray_api: str = "auto",
+                 device: str | torch.device = "cpu"):
         self._conns: list = []
         self._workers: list = []
         self._pending: list = []  # pipes owing a reply to the last command sent on them
@@ -154,7 +155,7 @@ class ShardedSimulator(NavSimulator):
         for tensor in self._shared.values():
             tensor.share_memory_()
         self._fresh: set[str] = set()  # shared results valid for the current poses
-        sim_kwargs = {"motion": motion, "physics_dt": physics_dt, "ray_threads": 1}
+        sim_kwargs = {"motion": motion, "physics_dt": physics_dt, "ray_threads": 1, "ray_api": ray_api}
         ctx = mp.get_context("spawn")
         for bounds in self.bounds:
             parent, child = ctx.Pipe()

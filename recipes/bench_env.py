@@ -183,17 +183,24 @@ def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_r
     return rec
 
 
-def bench_single(backend, motion, stage, beams, robots, budget, common) -> dict:
+def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api: str = "auto") -> dict:
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
-                       ray_threads=common["ray_threads"])
+                       ray_threads=common["ray_threads"], ray_api=ray_api)
     env = TurtleBot3NavEnv(cfg, seed=0)
     try:
         rate, steps, cpu_rate, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
         sim_ms = _sim_ms(env.sim, robots, *budget)
+        used = getattr(env.sim, "ray_api", None)  # the PyBullet backend says which path its rays took
     finally:
         env.close()
     return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
-                   {**common, "mode": "single"}, windows)
+                   {**common, "mode": "single", "ray_api": used}, windows)
+
+
+def bench_single_raytestbatch(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """:func:`bench_single` with the rays cast through ``p.rayTestBatch`` (``env.ray_api=python``): the baseline the
+    default C-API path is compared with, measured in the same run."""
+    return bench_single(backend, motion, stage, beams, robots, budget, common, ray_api="python")
 
 
 def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
@@ -220,7 +227,14 @@ def _two_process_record(env, cfg: NavEnvConfig, budget, common, mode: str) -> di
     finally:
         env.close()
     return _record(cfg.backend, cfg.motion, cfg.stage, cfg.beams, cfg.num_robots, 2, rate, steps, None, None,
-                   {**common, "ray_threads": 1, "threads": 1, "mode": mode}, windows)
+                   {**common, "ray_threads": 1, "threads": 1, "mode": mode, "ray_api": _default_ray_api()}, windows)
+
+
+def _default_ray_api() -> str:
+    """The ray path ``env.ray_api=auto`` takes in this installation (what worker processes use)."""
+    from tb3nav.envs.bullet_rays import capi_unavailable_reason
+
+    return "c" if capi_unavailable_reason() is None else "python"
 
 
 def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, queue) -> None:
@@ -266,7 +280,7 @@ def bench_two_raw_processes(backend, motion, stage, beams, robots, budget, commo
     cpu_rate = sum(r[0] / max(r[2], 1e-9) for r in results)
     steps = min(r[3] for r in results)
     return _record(backend, motion, stage, beams, robots, 2, rate, steps, cpu_rate, None,
-                   {**common, "ray_threads": 1, "threads": 1, "mode": "raw_processes"})
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "raw_processes", "ray_api": _default_ray_api()})
 
 
 def grid(quick: bool, backends: list[str]) -> list[tuple]:
@@ -278,6 +292,8 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
             for beams in (10, 360):
                 for n in robots:
                     jobs.append((bench_single, "pybullet", motion, "4", beams, n))
+            for beams in (10, 360):  # the rayTestBatch baseline of the N = 32 targets, in the same run
+                jobs.append((bench_single_raytestbatch, "pybullet", motion, "4", beams, 32))
         jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))
@@ -341,7 +357,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     records = []
     header = f"{'backend':9} {'motion':9} {'st':>2} {'beams':>5} {'N':>5} {'proc':>4} {'robot-steps/s':>13} " \
-             f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5} {'ceiling':>7}"
+             f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5} {'ceiling':>7} {'rays':>6}"
     print(header, flush=True)
     for fn, backend, motion, stage, beams, robots in grid(args.quick, backends):
         # the machine's speed right now (it drifts): the empty-world ray ceiling, just before each measurement
@@ -354,7 +370,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         cpu = "-" if rec["robot_steps_per_cpu_s"] is None else f"{rec['robot_steps_per_cpu_s']:,.0f}"
         print(f"{backend:9} {motion:9} {stage:>2} {beams:>5} {robots:>5} {rec['processes']:>4} "
               f"{rec['robot_steps_per_s']:>13,.0f} {cpu:>10} {scan:>8} {mot:>9} {rec['vs_gazebo']:>9,.0f} "
-              f"{rec['load_avg_1min']:>5} {'-' if ceiling is None else f'{ceiling / 1e6:.2f}M':>7}", flush=True)
+              f"{rec['load_avg_1min']:>5} {'-' if ceiling is None else f'{ceiling / 1e6:.2f}M':>7} "
+              f"{rec.get('ray_api') or '-':>6}", flush=True)
     if skipped:
         print(f"skipped backends that do not import: {', '.join(skipped)}", flush=True)
 

@@ -295,3 +295,6 @@ def test_bench_env_writes_the_required_fields(tmp_path):
     grid = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single}
     assert grid == {(m, b, n) for m in ("kinematic", "dynamic") for b in (10, 360) for n in (1, 8, 32, 128)}
     assert any(j[0] is bench_env.bench_two_processes and j[5] == 32 for j in jobs)
+    baseline = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single_raytestbatch}
+    assert baseline == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}
+    assert rec["ray_api"] in ("c", "python")

@@ -86,12 +86,16 @@ class NavEnvConfig:
         ray_threads: ``numThreads`` of PyBullet's ``rayTestBatch`` (0: all cores).
         ray_api: ``pybullet`` only: how the LIDAR's ray batches reach Bullet. ``auto`` (default): through Bullet's C
             API where it is reachable (the command ``rayTestBatch`` sends, results read as one array, identical
-            values: :mod:`tb3nav.envs.bullet_rays`), else ``rayTestBatch``; ``c``: the C API or an error;
+            values: :mod:`tb3nav.envs.bullet_capi`), else ``rayTestBatch``; ``c``: the C API or an error;
             ``python``: ``rayTestBatch``.
         sim_processes: ``pybullet`` only: split the robots over this many worker processes, each with its own
             PyBullet client casting serially (:class:`tb3nav.envs.sharded_sim.ShardedSimulator`; pybullet holds the
             GIL, so a second core needs a second process). The env itself stays one object in this process, so
             everything else (seeding included) is unchanged. 1: no workers.
+        sim_threads: ``pybullet`` only: split the robots over this many PyBullet worlds in this process, stepped
+            and scanned side by side by as many threads (:class:`tb3nav.envs.threaded_sim.ThreadedSimulator`;
+            needs Bullet's C API, ``ray_api`` auto or c, which releases the GIL). Results identical to one world.
+            1: one world.
         device: torch device of the env's tensors (``tensor`` backend: where it computes).
     """
 
@@ -114,6 +118,7 @@ class NavEnvConfig:
     ray_threads: int = 0
     ray_api: str = "auto"
     sim_processes: int = 1
+    sim_threads: int = 1
     device: str = "cpu"
 
     def validate(self) -> "NavEnvConfig":
@@ -143,6 +148,18 @@ class NavEnvConfig:
         if int(self.sim_processes) != self.sim_processes or not 1 <= self.sim_processes <= self.num_robots:
             raise ValueError(f"env.sim_processes: must be an integer in [1, num_robots={self.num_robots}], "
                              f"got {self.sim_processes!r}")
+        if int(self.sim_threads) != self.sim_threads or not 1 <= self.sim_threads <= self.num_robots:
+            raise ValueError(f"env.sim_threads: must be an integer in [1, num_robots={self.num_robots}], "
+                             f"got {self.sim_threads!r}")
+        if self.sim_threads > 1 and self.backend != "pybullet":
+            raise ValueError(f"env.sim_threads: only the 'pybullet' backend runs worlds in threads, got "
+                             f"{self.sim_threads} with backend {self.backend!r} (use 1)")
+        if self.sim_threads > 1 and self.sim_processes > 1:
+            raise ValueError(f"env.sim_threads: {self.sim_threads} threads and env.sim_processes: "
+                             f"{self.sim_processes} processes cannot be combined; set one of them to 1")
+        if self.sim_threads > 1 and self.ray_api == "python":
+            raise ValueError("env.sim_threads: threads run side by side only through Bullet's C API; "
+                             "env.ray_api='python' would make them take turns (use 'auto' or 'c')")
         if self.sim_processes > 1 and self.backend != "pybullet":
             raise ValueError(f"env.sim_processes: only the 'pybullet' backend runs in worker processes, got "
                              f"{self.sim_processes} with backend {self.backend!r} (use 1)")
@@ -162,6 +179,17 @@ def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> 
             motion=config.motion,
             physics_dt=config.physics_dt,
             ray_api=config.ray_api,
+        )
+    if config.backend == "pybullet" and config.sim_threads > 1:
+        from tb3nav.envs.threaded_sim import ThreadedSimulator
+
+        return ThreadedSimulator(
+            stage,
+            config.num_robots,
+            angles,
+            threads=int(config.sim_threads),
+            motion=config.motion,
+            physics_dt=config.physics_dt,
         )
     if config.backend == "pybullet":
         from tb3nav.envs.pybullet_sim import PyBulletSimulator

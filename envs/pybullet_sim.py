@@ -10,7 +10,7 @@ Built for speed along the lines measured on this project's 2-core machines (shar
 - **LIDAR** through ``rayTestBatch`` in calls of at most 16,383 rays (16,384 silently returns nothing), split by
   whole robots, with C-contiguous float64 arrays. By default (``ray_api="auto"``) each batch goes to Bullet as the
   very command ``rayTestBatch`` sends, through Bullet's C API, and the hit fractions are read as one array
-  (:mod:`tb3nav.envs.bullet_rays`): ``rayTestBatch`` itself builds ten Python objects per ray, serially, which was
+  (:mod:`tb3nav.envs.bullet_capi`): ``rayTestBatch`` itself builds ten Python objects per ray, serially, which was
   about half of every ray's cost here; the results are bit-identical. With ``ray_api="python"`` (or where the C API is
   not reachable) ``rayTestBatch`` is called, ``gc`` disabled around it and ``np.fromiter`` reading the fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
   shape (at most 0.110 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
@@ -63,14 +63,14 @@ import numpy as np
 import pybullet as p
 import torch
 
-from tb3nav.envs.bullet_rays import batch_ray_caster
+from tb3nav.envs.bullet_capi import bullet_c_client
 from tb3nav.envs.simulator import NavSimulator, unicycle_step
 from tb3nav.envs.stages import Box, Stage
 
 __all__ = ["PyBulletSimulator", "MAX_RAYS_PER_CALL", "CYLINDER_SIDES", "RAY_APIS"]
 
 #: How the LIDAR's ray batches reach Bullet: ``c`` sends rayTestBatch's command through Bullet's C API and reads the
-#: fractions as an array (:mod:`tb3nav.envs.bullet_rays`: identical results, 1.5-2x faster rays measured at N = 32,
+#: fractions as an array (:mod:`tb3nav.envs.bullet_capi`: identical results, 1.5-2x faster rays measured at N = 32,
 #: 360 beams); ``python`` calls ``p.rayTestBatch``; ``auto`` takes ``c`` where it is reachable.
 RAY_APIS = ("auto", "c", "python")
 
@@ -292,12 +292,12 @@ class PyBulletSimulator(NavSimulator):
             physicsClientId=cid,
         )
         self._build_world()
-        self._caster, self.ray_api = None, "python"
+        self._capi, self.ray_api = None, "python"
         if ray_api != "python":
-            self._caster, reason = batch_ray_caster(cid, _RAY_MASK)
-            if self._caster is None and ray_api == "c":
+            self._capi, reason = bullet_c_client(cid, _RAY_MASK)
+            if self._capi is None and ray_api == "c":
                 raise ValueError(f"env.ray_api: 'c' cannot reach Bullet's C API here ({reason}); use 'auto' or 'python'")
-            if self._caster is None:
+            if self._capi is None:
                 warnings.warn(f"env.ray_api='auto': casting through rayTestBatch, Bullet's C API is not reachable "
                               f"({reason}); the LIDAR is slower but identical", RuntimeWarning, stacklevel=2)
             else:
@@ -494,8 +494,11 @@ class PyBulletSimulator(NavSimulator):
                                         forces=forces, physicsClientId=cid)
         substeps = max(1, round(duration / self.physics_dt))
         p.setPhysicsEngineParameter(fixedTimeStep=duration / substeps, physicsClientId=cid)
-        for _ in range(substeps):
-            p.stepSimulation(physicsClientId=cid)
+        if self._capi is not None:  # the same command; without the GIL, so another world's thread can run
+            self._capi.step_simulation(substeps)
+        else:
+            for _ in range(substeps):
+                p.stepSimulation(physicsClientId=cid)
         out = np.empty((self.num_robots, 3), dtype=np.float64)
         for i, body in enumerate(self._robots):
             (x, y, _), (qx, qy, qz, qw) = p.getBasePositionAndOrientation(body, physicsClientId=cid)
@@ -539,8 +542,8 @@ class PyBulletSimulator(NavSimulator):
                 threads = self.ray_threads
                 if threads == 0 and stop - start < SERIAL_RAY_BATCH:
                     threads = 1
-                if self._caster is not None:  # the same command, results read without Python tuples
-                    self._caster.cast(ray_from[start:stop], ray_to[start:stop], threads, out=fractions[start:stop])
+                if self._capi is not None:  # the same command, results read without Python tuples
+                    self._capi.cast(ray_from[start:stop], ray_to[start:stop], threads, out=fractions[start:stop])
                     continue
                 hits = p.rayTestBatch(
                     ray_from[start:stop], ray_to[start:stop], numThreads=threads,

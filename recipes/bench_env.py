@@ -10,8 +10,12 @@ machine's PyBullet ray ceiling measured just before the record: this VM's speed 
 ``scan_ms`` / ``motion_ms`` / ``clearance_ms`` (one call of the simulator's ``scan()`` / ``advance()`` /
 ``clearance()``), ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per
 step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine
-reads slower). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``;
-kinematic 360 beams at N = 32 also over two processes (:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
+reads slower), plus ``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's C API, the default, or ``python``,
+``rayTestBatch``) and ``sim_threads``. The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic
+for ``pybullet``; at N = 32 also through ``rayTestBatch`` (``env.ray_api=python``, the baseline of the C-API path in
+the same run) and with two worlds in two threads of the one process (``env.sim_threads=2``; there ``motion_ms``
+includes the scan, which the threads cast right after moving, and ``scan_ms`` is empty); kinematic 360 beams at
+N = 32 also over two processes (:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
 ``ParallelEnv`` of two batched envs of N/2 robots; one env whose simulator is split over two worker processes,
 ``env.sim_processes=2``, also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core
 needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
@@ -172,7 +176,7 @@ def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_r
         "env_steps_per_s": round(rate / robots, 2),
         "steps_measured": steps,
         "robot_steps_per_cpu_s": None if cpu_rate is None else round(cpu_rate, 1),
-        **{k: None if sim_ms is None else round(sim_ms[k], 4)
+        **{k: None if sim_ms is None or sim_ms[k] is None else round(sim_ms[k], 4)
            for k in ("scan_ms", "motion_ms", "clearance_ms", "scan_cpu_ms", "motion_cpu_ms", "clearance_cpu_ms")},
         "vs_gazebo": round(rate / GAZEBO_STEPS_PER_S, 1),
         "gazebo_steps_per_s": GAZEBO_STEPS_PER_S,
@@ -183,24 +187,35 @@ def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_r
     return rec
 
 
-def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api: str = "auto") -> dict:
+def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api: str = "auto",
+                 sim_threads: int = 1) -> dict:
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
-                       ray_threads=common["ray_threads"], ray_api=ray_api)
+                       ray_threads=common["ray_threads"] if sim_threads == 1 else 1, ray_api=ray_api,
+                       sim_threads=sim_threads)
     env = TurtleBot3NavEnv(cfg, seed=0)
     try:
         rate, steps, cpu_rate, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
         sim_ms = _sim_ms(env.sim, robots, *budget)
+        if sim_threads > 1:  # advance() casts the scan in its threads: motion_ms includes it, scan() reads a copy
+            sim_ms.update(scan_ms=None, scan_cpu_ms=None)
         used = getattr(env.sim, "ray_api", None)  # the PyBullet backend says which path its rays took
     finally:
         env.close()
+    extra = {"mode": "single"} if sim_threads == 1 else {"mode": "sim_threads", "ray_threads": 1, "threads": 1}
     return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
-                   {**common, "mode": "single", "ray_api": used}, windows)
+                   {**common, **extra, "ray_api": used, "sim_threads": sim_threads}, windows)
 
 
 def bench_single_raytestbatch(backend, motion, stage, beams, robots, budget, common) -> dict:
     """:func:`bench_single` with the rays cast through ``p.rayTestBatch`` (``env.ray_api=python``): the baseline the
     default C-API path is compared with, measured in the same run."""
     return bench_single(backend, motion, stage, beams, robots, budget, common, ray_api="python")
+
+
+def bench_sim_threads(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """One process, its robots in two PyBullet worlds stepped and scanned side by side by two threads
+    (``env.sim_threads=2``, :class:`tb3nav.envs.threaded_sim.ThreadedSimulator`: Bullet's C API releases the GIL)."""
+    return bench_single(backend, motion, stage, beams, robots, budget, common, sim_threads=2)
 
 
 def bench_two_processes(backend, motion, stage, beams, robots, budget, common) -> dict:
@@ -232,7 +247,7 @@ def _two_process_record(env, cfg: NavEnvConfig, budget, common, mode: str) -> di
 
 def _default_ray_api() -> str:
     """The ray path ``env.ray_api=auto`` takes in this installation (what worker processes use)."""
-    from tb3nav.envs.bullet_rays import capi_unavailable_reason
+    from tb3nav.envs.bullet_capi import capi_unavailable_reason
 
     return "c" if capi_unavailable_reason() is None else "python"
 
@@ -294,6 +309,8 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
                     jobs.append((bench_single, "pybullet", motion, "4", beams, n))
             for beams in (10, 360):  # the rayTestBatch baseline of the N = 32 targets, in the same run
                 jobs.append((bench_single_raytestbatch, "pybullet", motion, "4", beams, 32))
+            for beams in (10, 360):
+                jobs.append((bench_sim_threads, "pybullet", motion, "4", beams, 32))
         jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))

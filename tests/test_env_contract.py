@@ -295,18 +295,23 @@ def test_parallel_env_splits_robots_over_processes():
         twin.close()
 
 
-def test_sharded_simulator_steps_exactly_like_one_process():
-    """sim_processes=2: the robots' PyBullet worlds live in two worker processes, the env in this one; the same seed
-    gives the same observations, rewards and outcomes as sim_processes=1, step for step (kinematic: bit for bit),
-    through partial resets. Bad values are clear errors naming the field."""
-    with pytest.raises(ValueError, match="env.sim_processes"):
-        NavEnvConfig(num_robots=2, sim_processes=3).validate()
-    with pytest.raises(ValueError, match="env.sim_processes: only the 'pybullet' backend"):
-        NavEnvConfig(num_robots=4, sim_processes=2, backend="tensor").validate()
+#: the two ways of splitting the PyBullet robots over cores: (config field, simulator class)
+SPLITS = [("sim_processes", "ShardedSimulator"), ("sim_threads", "ThreadedSimulator")]
+
+
+@pytest.mark.parametrize(("field", "simulator"), SPLITS)
+def test_split_simulator_steps_exactly_like_one_world(field, simulator):
+    """sim_processes=2 (worker processes) or sim_threads=2 (worlds in threads): the env stays one object in this
+    process; the same seed gives the same observations, rewards and outcomes as one world, step for step (kinematic:
+    bit for bit), through partial resets. Bad values are clear errors naming the field."""
+    with pytest.raises(ValueError, match=f"env.{field}"):
+        NavEnvConfig(num_robots=2, **{field: 3}).validate()
+    with pytest.raises(ValueError, match=f"env.{field}: only the 'pybullet' backend"):
+        NavEnvConfig(num_robots=4, backend="tensor", **{field: 2}).validate()
     cfg = NavEnvConfig(stage="2", num_robots=5, beams=360, max_steps=6)
-    one, two = make_env(cfg, seed=3), make_env(dataclasses.replace(cfg, sim_processes=2), seed=3)
+    one, two = make_env(cfg, seed=3), make_env(dataclasses.replace(cfg, **{field: 2}), seed=3)
     try:
-        assert type(two.sim).__name__ == "ShardedSimulator" and two.sim.bounds == [(0, 3), (3, 5)]
+        assert type(two.sim).__name__ == simulator and two.sim.bounds == [(0, 3), (3, 5)]
         td_one, td_two = one.reset(), two.reset()
         assert torch.equal(td_one["observation"], td_two["observation"])
         gen = torch.Generator().manual_seed(1)
@@ -328,21 +333,39 @@ def test_sharded_simulator_steps_exactly_like_one_process():
     two.close()  # idempotent
 
 
-def test_sharded_simulator_dynamic_mode_matches_one_process():
+def _split_simulator(simulator: str, stage, n: int, angles, motion: str):
+    if simulator == "ShardedSimulator":
+        from tb3nav.envs.sharded_sim import ShardedSimulator
+
+        return ShardedSimulator(stage, n, angles, processes=2, motion=motion)
+    from tb3nav.envs.threaded_sim import ThreadedSimulator
+
+    return ThreadedSimulator(stage, n, angles, threads=2, motion=motion)
+
+
+@pytest.mark.parametrize(("stage_key", "simulator"), [("1", "ShardedSimulator"), ("1", "ThreadedSimulator"),
+                                                      ("6", "ThreadedSimulator")])
+def test_split_simulator_dynamic_mode_matches_one_world(stage_key, simulator):
+    """Physics in two worlds at once (threads: side by side without the GIL) moves every robot as one world does;
+    stage 6 adds its free walls, restored by a partial reset."""
     from tb3nav.envs.pybullet_sim import PyBulletSimulator
-    from tb3nav.envs.sharded_sim import ShardedSimulator
 
     ang = beam_angles(10)[0]
-    one = PyBulletSimulator(load_stage("1"), 3, ang, motion="dynamic")
-    two = ShardedSimulator(load_stage("1"), 3, ang, processes=2, motion="dynamic")
+    stage = load_stage(stage_key)
+    one = PyBulletSimulator(stage, 3, ang, motion="dynamic")
+    two = _split_simulator(simulator, stage, 3, ang, "dynamic")
     try:
         gen = torch.Generator().manual_seed(2)
-        for _ in range(6):
+        for step in range(8):
             linear, angular = random_body_velocities(3, gen)
             one.advance(linear, angular, 0.15)
             two.advance(linear, angular, 0.15)
             assert torch.allclose(one.poses(), two.poses(), atol=1e-8, rtol=0)
             assert torch.allclose(one.scan(), two.scan(), atol=1e-5, rtol=0)
+            if step == 4:
+                start = torch.tensor([stage.start_pose], dtype=torch.float64)
+                one.set_poses(torch.tensor([2]), start)
+                two.set_poses(torch.tensor([2]), start)
     finally:
         one.close()
         two.close()

@@ -298,3 +298,5 @@ def test_bench_env_writes_the_required_fields(tmp_path):
     baseline = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single_raytestbatch}
     assert baseline == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}
     assert rec["ray_api"] in ("c", "python")
+    threaded = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_sim_threads}
+    assert threaded == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}

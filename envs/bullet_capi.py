@@ -1,21 +1,24 @@
-"""``rayTestBatch`` without its Python result tuples: Bullet's batch ray-cast command through its C API.
+"""Two of pybullet's hot calls through Bullet's C API: the batch ray cast without its Python result tuples, and
+the physics step without the GIL.
 
-``pybullet.rayTestBatch`` is a thin wrapper over Bullet's C client API: it creates a batch ray-cast command
-(``b3CreateRaycastBatchCommandInit``), adds the rays, submits it, and then builds one Python tuple per ray
-(object id, link, fraction, hit position, hit normal: ten Python objects per ray). That last part is serial, holds
-the GIL, and costs 0.4-0.8 µs of the ~1 µs each LIDAR ray takes on the 2-core machines (measured: rays of near-zero
-length still cost 0.5-0.8 µs through ``rayTestBatch``; shared/notes/performance.md). :class:`BatchRayCaster` sends
-the *same* command to the *same* physics client through the functions the pybullet extension module exports
-(``b3RaycastBatchAddRays``, ``b3SubmitClientCommandAndWaitStatus``, ``b3GetRaycastInformation``, ...) and reads the
-hit fractions straight out of Bullet's result array into numpy. The geometry, the threads and the results are
-Bullet's own, so the fractions are bit-identical to ``rayTestBatch``'s (checked on every caster's first call and in
-the tests); ``ctypes`` also releases the GIL while Bullet casts.
+``pybullet`` is a thin Python layer over Bullet's C client API. Its ``rayTestBatch`` creates a batch ray-cast
+command (``b3CreateRaycastBatchCommandInit``), adds the rays, submits it, and then builds one Python tuple per ray
+(object id, link, fraction, hit position, hit normal: ten Python objects per ray); that last part is serial, holds the
+GIL, and was about half of each LIDAR ray's cost on the 2-core machines (rays of near-zero length still cost
+0.5-0.8 µs through ``rayTestBatch``, measured; shared/notes/performance.md). ``stepSimulation`` holds the GIL for the
+whole physics step, so a second world in a second Python thread cannot run beside it. :class:`BulletCClient` sends
+the *same* commands to the *same* physics client through the functions the pybullet extension module exports
+(``b3RaycastBatchAddRays``, ``b3InitStepSimulationCommand``, ``b3SubmitClientCommandAndWaitStatus``,
+``b3GetRaycastInformation``, ...), reads the hit fractions straight out of Bullet's result array into numpy, and,
+being ``ctypes`` calls, releases the GIL while Bullet works. Geometry, threads, physics and results are Bullet's own:
+the fractions are bit-identical to ``rayTestBatch``'s (checked on every client's first cast and in the tests) and the
+steps identical to ``stepSimulation``'s.
 
 The one thing pybullet does not export is the map from a Python client id to its C handle (a static array,
 ``sPhysicsClients1`` in ``pybullet.c``). Its address is read from the extension module's ELF symbol table (pybullet's
 wheels ship it unstripped) and relocated by the load address of an exported function. Wherever that fails (a
-stripped or different build, not Linux), :func:`batch_ray_caster` returns ``None`` with the reason, and the caller
-keeps ``rayTestBatch``.
+stripped or different build, not Linux), :func:`bullet_c_client` returns ``None`` with the reason, and the caller
+keeps pybullet's own calls.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ import sys
 import numpy as np
 import pybullet as p
 
-__all__ = ["BatchRayCaster", "batch_ray_caster", "capi_unavailable_reason"]
+__all__ = ["BulletCClient", "bullet_c_client", "capi_unavailable_reason"]
 
 #: ``sizeof(struct b3RayHitInfo)`` (SharedMemoryPublic.h): double fraction; int body, link; double pos[3], normal[3].
 _HIT_INFO_DOUBLES = 8
@@ -97,6 +100,7 @@ def _capi() -> tuple[ctypes.CDLL, int] | str:
         "b3GetStatusType": ([void_p], c_int),
         "b3GetRaycastInformation": ([void_p, ctypes.POINTER(_RaycastInformation)], None),
         "b3CanSubmitCommand": ([void_p], c_int),
+        "b3InitStepSimulationCommand": ([void_p], void_p),
     }
     for name, (args, result) in signatures.items():
         fn = getattr(lib, name)
@@ -105,15 +109,15 @@ def _capi() -> tuple[ctypes.CDLL, int] | str:
 
 
 def capi_unavailable_reason() -> str | None:
-    """``None`` when :class:`BatchRayCaster` can run here, else why it cannot."""
+    """``None`` when :class:`BulletCClient` can run here, else why it cannot."""
     found = _capi()
     return found if isinstance(found, str) else None
 
 
-class BatchRayCaster:
-    """Cast ray batches in pybullet client ``client_id`` and return their hit fractions as a numpy array.
+class BulletCClient:
+    """Ray batches and physics steps of pybullet client ``client_id`` through Bullet's C API (GIL released).
 
-    Equivalent to ``np.array([h[2] for h in p.rayTestBatch(ray_from, ray_to, numThreads=threads,
+    :meth:`cast` is equivalent to ``np.array([h[2] for h in p.rayTestBatch(ray_from, ray_to, numThreads=threads,
     collisionFilterMask=mask, physicsClientId=client_id)])``, without the per-ray Python objects. The first call is
     cast both ways and must agree exactly, which also pins the status code of a completed cast; every later call
     checks that status and the number of results, so a failed command raises instead of returning stale data.
@@ -178,6 +182,14 @@ class BatchRayCaster:
             self._completed_status = status
         return out
 
+    def step_simulation(self, count: int = 1) -> None:
+        """``count`` times ``p.stepSimulation(physicsClientId=client_id)``, the same command, without the GIL."""
+        lib, handle = self._lib, self._handle
+        if not p.isConnected(physicsClientId=self._client_id):  # a stale handle would crash the process
+            raise RuntimeError(f"pybullet client {self._client_id} was disconnected")
+        for _ in range(int(count)):
+            lib.b3SubmitClientCommandAndWaitStatus(handle, lib.b3InitStepSimulationCommand(handle))
+
     def _check_against_pybullet(self, ray_from, ray_to, threads, fractions) -> None:
         reference = p.rayTestBatch(ray_from, ray_to, numThreads=int(threads), collisionFilterMask=self._mask,
                                    physicsClientId=self._client_id)
@@ -189,12 +201,12 @@ class BatchRayCaster:
             )
 
 
-def batch_ray_caster(client_id: int, collision_filter_mask: int = -1) -> tuple[BatchRayCaster | None, str | None]:
-    """A :class:`BatchRayCaster` for ``client_id``, or ``(None, reason)`` where the C API cannot be reached."""
+def bullet_c_client(client_id: int, collision_filter_mask: int = -1) -> tuple[BulletCClient | None, str | None]:
+    """A :class:`BulletCClient` for ``client_id``, or ``(None, reason)`` where the C API cannot be reached."""
     reason = capi_unavailable_reason()
     if reason is not None:
         return None, reason
     try:
-        return BatchRayCaster(client_id, collision_filter_mask), None
+        return BulletCClient(client_id, collision_filter_mask), None
     except RuntimeError as err:
         return None, str(err)

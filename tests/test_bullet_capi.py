@@ -1,4 +1,4 @@
-"""Bullet's batch ray cast through its C API (tb3nav.envs.bullet_rays) against pybullet's own rayTestBatch."""
+"""Bullet's batch ray cast through its C API (tb3nav.envs.bullet_capi) against pybullet's own rayTestBatch."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pybullet as p
 import pytest
 import torch
 
-from tb3nav.envs import bullet_rays
-from tb3nav.envs.bullet_rays import BatchRayCaster, capi_unavailable_reason
+from tb3nav.envs import bullet_capi
+from tb3nav.envs.bullet_capi import BulletCClient, capi_unavailable_reason
 from tb3nav.envs.nav_env import NavEnvConfig, make_env
 from tb3nav.envs.pybullet_sim import _RAY_MASK, PyBulletSimulator
 from tb3nav.envs.simulator import beam_angles
@@ -56,7 +56,7 @@ def test_caster_matches_raytestbatch_fractions_and_mask(threads):
         ray_from = np.column_stack([start + 0.12 * np.c_[np.cos(angle), np.sin(angle)], np.full(1500, 0.18)])
         ray_to = np.column_stack([start + 3.5 * np.c_[np.cos(angle), np.sin(angle)], np.full(1500, 0.18)])
         for mask in (-1, _RAY_MASK):
-            caster = BatchRayCaster(sim._client, mask)
+            caster = BulletCClient(sim._client, mask)
             got = caster.cast(ray_from, ray_to, threads)  # the first cast also checks itself against rayTestBatch
             again = caster.cast(ray_from, ray_to, threads)
             ref = p.rayTestBatch(ray_from, ray_to, numThreads=threads, collisionFilterMask=mask,
@@ -70,7 +70,7 @@ def test_caster_matches_raytestbatch_fractions_and_mask(threads):
 @needs_capi
 def test_caster_rejects_bad_batches_and_a_closed_client():
     client = p.connect(p.DIRECT)
-    caster = BatchRayCaster(client)
+    caster = BulletCClient(client)
     rays = np.zeros((4, 3))
     with pytest.raises(ValueError, match="ray_from/ray_to"):
         caster.cast(rays, np.zeros((3, 3)), 1)
@@ -82,9 +82,9 @@ def test_caster_rejects_bad_batches_and_a_closed_client():
     with pytest.raises(RuntimeError, match="disconnected"):
         caster.cast(rays, rays + 1.0, 1)
     with pytest.raises(ValueError, match="not connected"):
-        BatchRayCaster(client)
+        BulletCClient(client)
     with pytest.raises(ValueError, match="client_id"):
-        BatchRayCaster(5000)
+        BulletCClient(5000)
 
 
 def test_ray_api_is_validated_and_falls_back_where_the_c_api_is_unreachable(monkeypatch):
@@ -95,7 +95,7 @@ def test_ray_api_is_validated_and_falls_back_where_the_c_api_is_unreachable(monk
     reference = PyBulletSimulator(load_stage("1"), 2, beam_angles(10)[0], ray_api="python")
     expected = reference.scan()
     reference.close()
-    monkeypatch.setattr(bullet_rays, "_capi", lambda: "pretend: a stripped build")
+    monkeypatch.setattr(bullet_capi, "_capi", lambda: "pretend: a stripped build")
     with pytest.raises(ValueError, match="env.ray_api: 'c' cannot reach Bullet's C API here .*stripped"):
         PyBulletSimulator(load_stage("1"), 2, beam_angles(10)[0], ray_api="c")
     with pytest.warns(RuntimeWarning, match="rayTestBatch"):
@@ -121,3 +121,39 @@ def test_env_steps_identically_through_either_ray_api():
         env.close()
         outs.append(torch.stack(rows))
     assert torch.equal(outs[0], outs[1])
+
+
+@needs_capi
+def test_physics_steps_through_the_c_api_equal_stepsimulation():
+    from conftest import random_body_velocities
+
+    sims = {api: PyBulletSimulator(load_stage("6"), 3, beam_angles(10)[0], motion="dynamic", ray_api=api)
+            for api in ("c", "python")}
+    try:
+        gen = torch.Generator().manual_seed(4)
+        for _ in range(6):
+            linear, angular = random_body_velocities(3, gen)
+            for sim in sims.values():
+                sim.advance(linear, angular, 0.15)
+            assert torch.equal(sims["c"].poses(), sims["python"].poses())
+            assert torch.equal(sims["c"].scan(), sims["python"].scan())
+    finally:
+        for sim in sims.values():
+            sim.close()
+
+
+def test_sim_threads_needs_the_c_api_and_one_kind_of_split():
+    with pytest.raises(ValueError, match="env.sim_threads: threads run side by side only through Bullet's C API"):
+        NavEnvConfig(num_robots=4, sim_threads=2, ray_api="python").validate()
+    with pytest.raises(ValueError, match="cannot be combined"):
+        NavEnvConfig(num_robots=4, sim_threads=2, sim_processes=2).validate()
+
+
+def test_threaded_simulator_refuses_to_run_without_the_c_api(monkeypatch):
+    from tb3nav.envs.threaded_sim import ThreadedSimulator
+
+    monkeypatch.setattr(bullet_capi, "_capi", lambda: "pretend: a stripped build")
+    with pytest.raises(ValueError, match="env.sim_threads: threads run side by side only through Bullet's C API"):
+        ThreadedSimulator(load_stage("1"), 2, beam_angles(10)[0], threads=2)
+    with pytest.raises(ValueError, match="env.sim_threads"):
+        ThreadedSimulator(load_stage("1"), 1, beam_angles(10)[0], threads=2)

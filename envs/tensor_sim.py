@@ -268,8 +268,10 @@ class TensorSimulator(NavSimulator):
 
         pad_edge = torch.tensor([[_FAR, _FAR, _FAR, _FAR]], dtype=f64)  # A x B = 0: never a front face
         pad_box = torch.tensor([[_FAR, _FAR, 1.0, 0.0, 0.0, 0.0]], dtype=f64)
-        # [4, S + 1] (x0, y0, x1, y1 rows): gathers from it give contiguous [4, n, K] blocks
-        self._edge_columns = torch.cat([edges, pad_edge]).T.contiguous().to(dev)
+        # [4, S + 1] rows x0, y0 (endpoint A) and ex, ey (B - A): gathers from it give contiguous [4, n, K] blocks.
+        # The padding edge becomes A = far away, e = 0 (A x B = 0: never a front face).
+        padded = torch.cat([edges, pad_edge])
+        self._edge_columns = torch.cat([padded[:, 0:2], padded[:, 2:4] - padded[:, 0:2]], dim=1).T.contiguous().to(dev)
         self._boxes = torch.cat([box_rows, pad_box]).to(dev)
         # [G + 1, 6, Kb]: each cell's near boxes, column-major, for the clearance's one row gather per robot
         self._near_box_table = self._boxes[self._near_candidates].transpose(1, 2).contiguous()
@@ -429,30 +431,36 @@ class TensorSimulator(NavSimulator):
         else:
             idx = self._ray_candidates[cells]
         k = idx.shape[1]
-        # [4, n, K] float64: x0, y0, x1, y1. One 1-D index_select per column: 5x faster than advanced indexing or
+        # [4, n, K] float64: x0, y0, ex, ey. One 1-D index_select per column: 5x faster than advanced indexing or
         # index_select along dim 1 of the [4, S] table (measured, N = 4096).
         flat, cols = idx.reshape(-1), torch.empty(4, n, k, dtype=torch.float64, device=c.device)
         for column, out in zip(self._edge_columns, cols.view(4, -1)):
             torch.index_select(column, 0, flat, out=out)
-        # endpoints relative to the LIDAR origin, rotated into the robot frame, cross products and weights in
-        # float64 (float32 here costs up to 1e-5 m on long walls, measured); only the [n, K, B] work in ray_dtype.
-        rel_x = cols[0::2] - ox[:, None]  # [2, n, K]: endpoint A, endpoint B
-        rel_y = cols[1::2] - oy[:, None]
+        # A relative to the LIDAR origin, A and e = B - A rotated into the robot frame, the cross product and the
+        # weights in float64 (float32 here costs up to 1e-5 m on long walls, measured); only the [n, K, B] work in
+        # ray_dtype. Each line is one pass over [n, K] (fewer than with both endpoints rotated: ~20 % of the scan at
+        # 10 beams, measured).
+        ax, ay, ex, ey = cols.unbind(0)
+        rel_x, rel_y = ax - ox[:, None], ay - oy[:, None]
+        # A x B = A x (A + e) = A x e (relative to the origin, any frame): < 0 when the origin is outside: a front face
+        a_cross_b = torch.addcmul(rel_x * ey, rel_y, ex, value=-1.0)
+        # 1 / range = d x (A - B) / -(A x B) = d x e / (A x B) for a hit: chord = e * inv with inv = 1 / (A x B) on
+        # front faces and 0 on back faces and the padding rows.
+        inv = a_cross_b.clamp(max=-1e-300).reciprocal_().mul_(a_cross_b < 0)
         cn, sn = c[:, None], s[:, None]
-        end_x = torch.addcmul(cn * rel_x, sn, rel_y)
-        end_y = torch.addcmul(cn * rel_y, sn, rel_x, value=-1.0)
-        a_cross_b = end_x[0] * end_y[1] - end_y[0] * end_x[1]  # < 0: the origin is outside: a front face
-        # 1 / range = d x (A - B) / -(A x B) for a hit; weight 0 removes back faces and the padding rows.
-        weight = (-1.0 / a_cross_b.clamp(max=-1e-300)).mul_(a_cross_b < 0)
-        # [coefficient, quantity, n, K]; quantities chord, A and -B, with chord = (A - B) * weight: see
-        # _nearest_hits_impl. The writes round to ray_dtype (computed in float64, cast on store).
+        a_x = torch.addcmul(cn * rel_x, sn, rel_y)
+        a_y = torch.addcmul(cn * rel_y, sn, rel_x, value=-1.0)
+        e_x = torch.addcmul(cn * ex, sn, ey)
+        e_y = torch.addcmul(cn * ey, sn, ex, value=-1.0)
+        # [coefficient, quantity, n, K]; quantities chord, A and -B = -(A + e): see _nearest_hits_impl. The writes
+        # round to ray_dtype (computed in float64, cast on store).
         stacked = torch.empty(2, 3, n, k, dtype=dt, device=c.device)
-        torch.mul(end_x[0] - end_x[1], weight, out=stacked[0, 0])
-        torch.mul(end_y[0] - end_y[1], weight, out=stacked[1, 0])
-        stacked[0, 1] = end_x[0]
-        stacked[1, 1] = end_y[0]
-        torch.mul(end_x[1], -1.0, out=stacked[0, 2])
-        torch.mul(end_y[1], -1.0, out=stacked[1, 2])
+        torch.mul(e_x, inv, out=stacked[0, 0])
+        torch.mul(e_y, inv, out=stacked[1, 0])
+        stacked[0, 1] = a_x
+        stacked[1, 1] = a_y
+        torch.sub(a_x.neg_(), e_x, out=stacked[0, 2])
+        torch.sub(a_y.neg_(), e_y, out=stacked[1, 2])
         chunk = self.chunk_elements
         if chunk is None:  # CPU default, scaled by the intra-op threads that share each chunk
             chunk = CPU_CHUNK_ELEMENTS * max(1, torch.get_num_threads())

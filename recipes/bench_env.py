@@ -15,7 +15,8 @@ reads slower), plus ``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's 
 for ``pybullet``; at N = 32 also through ``rayTestBatch`` (``env.ray_api=python``, the baseline of the C-API path in
 the same run) and with two worlds in two threads of the one process (``env.sim_threads=2``; there ``motion_ms``
 includes the scan, which the threads cast right after moving, and ``scan_ms`` is empty); kinematic 360 beams at
-N = 32 also over two processes (:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
+N = 32 also over two processes (TorchRL's ``MultiSyncCollector`` with two env workers;
+:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
 ``ParallelEnv`` of two batched envs of N/2 robots; one env whose simulator is split over two worker processes,
 ``env.sim_processes=2``, also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core
 needs a second process); ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports):
@@ -298,6 +299,42 @@ def bench_two_raw_processes(backend, motion, stage, beams, robots, budget, commo
                    {**common, "ray_threads": 1, "threads": 1, "mode": "raw_processes", "ray_api": _default_ray_api()})
 
 
+def bench_collector_workers(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """TorchRL's own multi-process collection: a ``MultiSyncCollector`` of two worker processes, each stepping a
+    batched env of ``robots // 2`` robots with a random policy (``policy=None``); the rate counts the frames of the
+    batches it delivers (20 env steps per worker per batch)."""
+    import functools
+
+    from torchrl.collectors import MultiSyncCollector
+
+    from tb3nav.envs.nav_env import make_env
+
+    cfg = NavEnvConfig(stage=stage, num_robots=robots // 2, beams=beams, backend=backend, motion=motion,
+                       ray_threads=1)
+    factories = [functools.partial(make_env, cfg, seed) for seed in (0, 1)]
+    collector = MultiSyncCollector(factories, policy=None, frames_per_batch=robots * 20, total_frames=-1,
+                                   num_threads=1, num_sub_threads=1)
+    try:
+        batches = iter(collector)
+        next(batches)  # warm-up: worker start, first resets
+        state = {"frames": 0}
+
+        def one_batch():
+            state["frames"] += next(batches).numel()
+
+        rates, total = [], 0
+        for _ in range(common.get("repeats", REPEATS)):
+            state["frames"] = 0
+            calls, elapsed, _ = _timed_loop(one_batch, budget[0], 2, budget[2])
+            rates.append(state["frames"] / elapsed)
+            total += state["frames"] // robots
+    finally:
+        collector.shutdown()
+    return _record(backend, motion, stage, beams, robots, 2, statistics.median(rates), total, None, None,
+                   {**common, "ray_threads": 1, "threads": 1, "mode": "collector_workers",
+                    "ray_api": _default_ray_api()}, rates)
+
+
 def grid(quick: bool, backends: list[str]) -> list[tuple]:
     """(function, backend, motion, stage, beams, robots) of every measurement."""
     jobs = []
@@ -315,6 +352,7 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
         jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))
         jobs.append((bench_two_raw_processes, "pybullet", "kinematic", "4", 360, 32))
+        jobs.append((bench_collector_workers, "pybullet", "kinematic", "4", 360, 32))
     if "tensor" in backends:
         robots = (32, 1024) if quick else (1, 8, 32, 128, 512, 1024, 4096)
         stages = ("4",) if quick else ("4", "6")

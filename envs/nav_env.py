@@ -168,41 +168,21 @@ class NavEnvConfig:
 
 def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> NavSimulator:
     """Build the backend ``config.backend`` for ``stage`` casting ``angles``."""
-    if config.backend == "pybullet" and config.sim_processes > 1:
-        from tb3nav.envs.sharded_sim import ShardedSimulator
-
-        return ShardedSimulator(
-            stage,
-            config.num_robots,
-            angles,
-            processes=int(config.sim_processes),
-            motion=config.motion,
-            physics_dt=config.physics_dt,
-            ray_api=config.ray_api,
-        )
-    if config.backend == "pybullet" and config.sim_threads > 1:
-        from tb3nav.envs.threaded_sim import ThreadedSimulator
-
-        return ThreadedSimulator(
-            stage,
-            config.num_robots,
-            angles,
-            threads=int(config.sim_threads),
-            motion=config.motion,
-            physics_dt=config.physics_dt,
-        )
     if config.backend == "pybullet":
+        common = {"motion": config.motion, "physics_dt": config.physics_dt}
+        if config.sim_processes > 1:
+            from tb3nav.envs.sharded_sim import ShardedSimulator
+
+            return ShardedSimulator(stage, config.num_robots, angles, processes=int(config.sim_processes),
+                                    ray_api=config.ray_api, **common)
+        if config.sim_threads > 1:  # needs the C API: ray_api "python" is refused by validate()
+            from tb3nav.envs.threaded_sim import ThreadedSimulator
+
+            return ThreadedSimulator(stage, config.num_robots, angles, threads=int(config.sim_threads), **common)
         from tb3nav.envs.pybullet_sim import PyBulletSimulator
 
-        return PyBulletSimulator(
-            stage,
-            config.num_robots,
-            angles,
-            motion=config.motion,
-            physics_dt=config.physics_dt,
-            ray_threads=config.ray_threads,
-            ray_api=config.ray_api,
-        )
+        return PyBulletSimulator(stage, config.num_robots, angles, ray_threads=config.ray_threads,
+                                 ray_api=config.ray_api, **common)
     if config.backend == "tensor":
         if config.motion != "kinematic":
             raise ValueError("env.motion: the tensor backend supports only 'kinematic'")

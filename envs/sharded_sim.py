@@ -37,7 +37,7 @@ import torch.multiprocessing as mp
 from tb3nav.envs.simulator import NavSimulator
 from tb3nav.envs.stages import Stage
 
-__all__ = ["ShardedSimulator", "shard_bounds"]
+__all__ = ["ShardedSimulator", "shard_bounds", "check_split"]
 
 #: seconds to wait for a worker's reply before calling it dead (building a world of 64 robots takes ~2 s).
 REPLY_TIMEOUT = 120.0
@@ -52,6 +52,17 @@ def shard_bounds(num_robots: int, processes: int) -> list[tuple[int, int]]:
         bounds.append((start, stop))
         start = stop
     return bounds
+
+
+def check_split(field: str, unit: str, count, num_robots, device) -> None:
+    """``ValueError`` naming ``field`` unless ``count`` shards (``unit``: processes, threads) of ``num_robots`` PyBullet
+    robots on ``device`` can be built: an int >= 1, at least one robot each, on cpu."""
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"{field}: must be an int >= 1, got {count!r}")
+    if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < count:
+        raise ValueError(f"{field}: {count} {unit} need at least as many robots, got num_robots={num_robots!r}")
+    if torch.device(device).type != "cpu":
+        raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
 
 
 def _worker(conn, stage: Stage, bounds: tuple[int, int], beam_angles: torch.Tensor, sim_kwargs: dict,
@@ -130,14 +141,7 @@ class ShardedSimulator(NavSimulator):
         self._conns: list = []
         self._workers: list = []
         self._pending: list = []  # pipes owing a reply to the last command sent on them
-        if isinstance(processes, bool) or not isinstance(processes, int) or processes < 1:
-            raise ValueError(f"env.sim_processes: must be an int >= 1, got {processes!r}")
-        if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < processes:
-            raise ValueError(
-                f"env.sim_processes: {processes} processes need at least as many robots, got num_robots={num_robots!r}"
-            )
-        if torch.device(device).type != "cpu":
-            raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
+        check_split("env.sim_processes", "processes", processes, num_robots, device)
         super().__init__(stage, num_robots, beam_angles, device="cpu")
         self.processes = processes
         self.motion = motion

@@ -31,7 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from tb3nav.envs.pybullet_sim import PyBulletSimulator
-from tb3nav.envs.sharded_sim import shard_bounds
+from tb3nav.envs.sharded_sim import check_split, shard_bounds
 from tb3nav.envs.simulator import NavSimulator
 from tb3nav.envs.stages import Stage
 
@@ -56,13 +56,7 @@ class ThreadedSimulator(NavSimulator):
                  motion: str = "kinematic", physics_dt: float = 1.0 / 60.0, device: str | torch.device = "cpu"):
         self._shards: list[PyBulletSimulator] = []
         self._pool = None
-        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-            raise ValueError(f"env.sim_threads: must be an int >= 1, got {threads!r}")
-        if isinstance(num_robots, bool) or not isinstance(num_robots, int) or num_robots < threads:
-            raise ValueError(f"env.sim_threads: {threads} threads need at least as many robots, got "
-                             f"num_robots={num_robots!r}")
-        if torch.device(device).type != "cpu":
-            raise ValueError(f"env.device: the pybullet backend runs on 'cpu' only, got {device!r}")
+        check_split("env.sim_threads", "threads", threads, num_robots, device)
         super().__init__(stage, num_robots, beam_angles, device="cpu")
         self.threads = threads
         self.motion = motion

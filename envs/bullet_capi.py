@@ -137,7 +137,10 @@ class BulletCClient:
         if not p.isConnected(physicsClientId=client_id):
             raise ValueError(f"client_id: pybullet client {client_id} is not connected")
         self._client_id = client_id
-        self._handle = ctypes.c_void_p.from_address(table + ctypes.sizeof(ctypes.c_void_p) * client_id).value
+        # pybullet zeroes this slot on disconnect and may reuse it for a later client: every call compares it with
+        # the handle read here, so a stale handle is never used (it would crash the process)
+        self._slot = ctypes.c_void_p.from_address(table + ctypes.sizeof(ctypes.c_void_p) * client_id)
+        self._handle = self._slot.value
         if not self._handle or not self._lib.b3CanSubmitCommand(self._handle):
             raise RuntimeError(f"no C handle found for pybullet client {client_id}")
         self._mask = int(collision_filter_mask)
@@ -156,9 +159,7 @@ class BulletCClient:
                 f"ray_from/ray_to: expected two [R, 3] arrays with 0 < R < {p.MAX_RAY_INTERSECTION_BATCH_SIZE}, "
                 f"got {ray_from.shape} and {ray_to.shape}"
             )
-        lib, handle = self._lib, self._handle
-        if not p.isConnected(physicsClientId=self._client_id):  # a stale handle would crash the process
-            raise RuntimeError(f"pybullet client {self._client_id} was disconnected")
+        lib, handle = self._lib, self._live_handle()
         command = lib.b3CreateRaycastBatchCommandInit(handle)
         lib.b3RaycastBatchSetNumThreads(command, int(threads))
         lib.b3RaycastBatchAddRays(handle, command, ray_from.ctypes.data, ray_to.ctypes.data, count)
@@ -184,11 +185,14 @@ class BulletCClient:
 
     def step_simulation(self, count: int = 1) -> None:
         """``count`` times ``p.stepSimulation(physicsClientId=client_id)``, the same command, without the GIL."""
-        lib, handle = self._lib, self._handle
-        if not p.isConnected(physicsClientId=self._client_id):  # a stale handle would crash the process
-            raise RuntimeError(f"pybullet client {self._client_id} was disconnected")
+        lib, handle = self._lib, self._live_handle()
         for _ in range(int(count)):
             lib.b3SubmitClientCommandAndWaitStatus(handle, lib.b3InitStepSimulationCommand(handle))
+
+    def _live_handle(self) -> int:
+        if self._slot.value != self._handle:
+            raise RuntimeError(f"pybullet client {self._client_id} was disconnected")
+        return self._handle
 
     def _check_against_pybullet(self, ray_from, ray_to, threads, fractions) -> None:
         reference = p.rayTestBatch(ray_from, ray_to, numThreads=int(threads), collisionFilterMask=self._mask,

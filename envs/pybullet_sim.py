@@ -12,9 +12,11 @@ Built for speed along the lines measured on this project's 2-core machines (shar
   very command ``rayTestBatch`` sends, through Bullet's C API, and the hit fractions are read as one array
   (:mod:`tb3nav.envs.bullet_capi`): ``rayTestBatch`` itself builds ten Python objects per ray, serially, which was
   about half of every ray's cost here; the results are bit-identical. With ``ray_api="python"`` (or where the C API is
-  not reachable) ``rayTestBatch`` is called, ``gc`` disabled around it and ``np.fromiter`` reading the fractions. Robots are in a collision group the rays do not test: a ray starts 0.12 m out, beyond the robot's own
-  shape (at most 0.110 m from the LIDAR axis), and each copy holds one robot, so the rays could never hit one anyway;
-  the filter only spares the narrow phase.
+  not reachable) ``rayTestBatch`` is called, ``gc`` disabled around it and ``np.fromiter`` reading the fractions. In
+  ``dynamic`` mode the physics sub-steps go through the C API too (the same command as ``stepSimulation``, without the
+  GIL: :mod:`tb3nav.envs.threaded_sim` runs several worlds side by side). Robots are in a collision group the rays do
+  not test: a ray starts 0.12 m out, beyond the robot's own shape (at most 0.110 m from the LIDAR axis), and each
+  copy holds one robot, so the rays could never hit one anyway; the filter only spares the narrow phase.
 - ``kinematic`` motion integrates :func:`~tb3nav.envs.simulator.unicycle_step` exactly and does **not** move robot
   bodies every step (it does not even load them until :meth:`in_contact` is first called): :meth:`clearance` is
   analytic (below), and :meth:`in_contact` first rules out every robot whose LIDAR axis is farther from all obstacles

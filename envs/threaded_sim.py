@@ -5,9 +5,11 @@ Python threads used to take turns. Through Bullet's C API (:mod:`tb3nav.envs.bul
 so :class:`ThreadedSimulator` gives each of ``threads`` threads its own
 :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator` (its own ``DIRECT`` client, a contiguous slice of the robots,
 serial ray casts) and runs their physics sub-steps and LIDAR casts side by side, on as many cores. Unlike
-:class:`~tb3nav.envs.sharded_sim.ShardedSimulator` (worker processes) nothing is copied between processes and the
-worlds build in this process in the time one world takes per robot. What still takes the GIL are the per-robot
-pybullet calls around the physics (motor targets, base poses: microseconds each) and the numpy work around the rays.
+:class:`~tb3nav.envs.sharded_sim.ShardedSimulator` (worker processes) nothing is copied between processes and no
+interpreter starts per worker. What still takes the GIL are the per-robot pybullet calls around the physics (motor
+targets, base poses: microseconds each) and the numpy work around the rays. Measured on the 2-core VM (N = 32, stage
+4, results/bench_env_history/): 1.3-1.7x one world's robot-steps/s in ``dynamic`` mode, about 1x kinematic at 360
+beams (one world already casts on two ray threads) and 0.6x at 10 beams (the hand-off costs more than the work).
 
 :meth:`ThreadedSimulator.advance` moves every shard's robots and casts their scan in the same thread (the env reads
 the scan right after), so a step costs one round of thread hand-offs. Every robot is independent and each world's

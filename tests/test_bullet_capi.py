@@ -81,6 +81,13 @@ def test_caster_rejects_bad_batches_and_a_closed_client():
     p.disconnect(physicsClientId=client)
     with pytest.raises(RuntimeError, match="disconnected"):
         caster.cast(rays, rays + 1.0, 1)
+    reused = p.connect(p.DIRECT)  # pybullet hands out the lowest free id, often this one: still refused
+    try:
+        with pytest.raises(RuntimeError, match="disconnected"):
+            caster.step_simulation()
+        assert np.array_equal(BulletCClient(reused).cast(rays, rays + [1.0, 0.0, 0.0], 1), np.ones(4))
+    finally:
+        p.disconnect(physicsClientId=reused)
     with pytest.raises(ValueError, match="not connected"):
         BulletCClient(client)
     with pytest.raises(ValueError, match="client_id"):

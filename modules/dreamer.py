@@ -104,7 +104,9 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     ``optimizer_eps``, ``lr_warmup_steps``.
     Replay: ``batch_size`` x ``seq_len`` per update, ``train_ratio`` (replayed steps per env step),
     ``replay_capacity`` (transitions), ``prefill_steps`` (random env steps before learning; raised to
-    ``num_robots * seq_len`` so that every robot's stream holds one slice).
+    ``num_robots * seq_len`` so that every robot's stream holds one slice), ``reward_replay_fraction`` (0, plain
+    DreamerV3: the share of each batch's slices drawn around stored transitions with a positive reward, i.e. the
+    sparse +100 goal events; see :class:`SequenceReplayBuffer`).
     Execution: ``compile_train_step``, ``cudagraph`` (CUDA only), ``rssm_scan_unroll``, ``mixed_precision``.
     ``observation_key``: the env's flat observation entry.
     """
@@ -153,6 +155,7 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     train_ratio: float = 512.0
     replay_capacity: int = 500_000
     prefill_steps: int = 500
+    reward_replay_fraction: float = 0.0
     # execution
     compile_train_step: bool = False
     cudagraph: bool = False
@@ -188,6 +191,8 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
             raise ValueError(f"algo.train_ratio must be > 0, got {self.train_ratio}")
         if self.prefill_steps < 0:
             raise ValueError(f"algo.prefill_steps must be >= 0, got {self.prefill_steps}")
+        if not 0.0 <= self.reward_replay_fraction < 1.0:
+            raise ValueError(f"algo.reward_replay_fraction must be in [0, 1), got {self.reward_replay_fraction}")
         for name in ("model_lr", "actor_lr", "critic_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"algo.{name} must be > 0, got {getattr(self, name)}")
@@ -230,11 +235,61 @@ class SequenceReplayBuffer(TensorDictReplayBuffer):
 
     ``extend`` takes the loop's ``[N, T]`` collector batches (robots x time); the storage must be
     ``LazyTensorStorage(..., ndim=2)`` with ``dim_extend=1``, so each robot is one column.
+
+    ``reward_fraction`` > 0 replaces that share of each sample's ``seq_len`` slices (rounded down, at least one when
+    any is possible) by slices that hold a stored transition with a positive ``("next", "reward")``, at a uniformly
+    random place in the slice. Why: the navigation task's only positive reward is the +100 goal, and early in
+    training it is rare (12 of 15,040 stored transitions in one 360-beam run, 0.8 per 16 x 64 batch), so the reward
+    head learns to predict ~0 and imagination carries no goal signal (results/dreamerv3/variants/README.md). Like
+    prioritised replay this biases what the world model sees; 0 keeps DreamerV3's uniform slices.
     """
 
-    def __init__(self, *, keys: list[NestedKey], **kwargs):
+    def __init__(self, *, keys: list[NestedKey], seq_len: int | None = None, reward_fraction: float = 0.0,
+                 **kwargs):
         super().__init__(**kwargs)
         self._stored_keys = list(keys)
+        if reward_fraction and not seq_len:
+            raise ValueError("reward_fraction needs seq_len (the slice length of every sample)")
+        self._seq_len, self._reward_fraction = seq_len, float(reward_fraction)
+
+    def sample(self, *args, **kwargs):
+        batch = super().sample(*args, **kwargs)
+        if self._reward_fraction <= 0:
+            return batch
+        t = self._seq_len
+        slices = batch.reshape(-1, t)
+        rewarded = self._rewarded_slices(max(1, int(self._reward_fraction * slices.shape[0])))
+        if rewarded is None:
+            return batch
+        k = rewarded.shape[0]
+        keys = [key for key in self._stored_keys if key in slices.keys(True)]
+        mixed = torch.cat([rewarded.select(*keys), slices[k:].select(*keys)])
+        return mixed.reshape(-1)
+
+    def _rewarded_slices(self, count: int) -> TensorDictBase | None:
+        """``count`` slices ``[count, seq_len]`` around random positive-reward transitions, or None if none fits."""
+        storage, t = self._storage, self._seq_len
+        if not storage.initialized:
+            return None
+        data = storage._storage  # LazyTensorStorage(ndim=2): [capacity rows (time), robots]
+        filled = int(storage._len_along_dim0)  # rows written so far (at most the capacity)
+        if filled < t:
+            return None
+        reward = data.get(("next", "reward"))[:filled, ..., 0]  # [rows, robots]
+        cursor = int(self._writer._cursor) % data.shape[0]  # the next row to be written
+        times, robots = (reward > 0).nonzero(as_tuple=True)
+        if times.numel() == 0:
+            return None
+        pick = torch.randint(times.numel(), (count,))
+        start = times[pick] - torch.randint(t, (count,))
+        start = start.clamp(0, filled - t)
+        if filled == data.shape[0]:  # a full ring: a slice must not run across the write cursor (old | new data)
+            ok = ~((start < cursor) & (start + t > cursor))
+            start, pick = start[ok], pick[ok]
+            if start.numel() == 0:
+                return None
+        steps = start[:, None] + torch.arange(t)
+        return data[steps, robots[pick][:, None].expand_as(steps)]
 
     def extend(self, data: TensorDictBase, *args, **kwargs):
         if data.ndim != 2:
@@ -477,6 +532,8 @@ class DreamerV3(Algorithm):
                                  strict_length=True),
             dim_extend=1,
             batch_size=cfg.batch_size * cfg.seq_len,
+            seq_len=cfg.seq_len,
+            reward_fraction=cfg.reward_replay_fraction,
         )
 
     # ------------------------------------------------------------------------------------------------ learning

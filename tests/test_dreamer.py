@@ -210,6 +210,50 @@ def test_replay_stores_documented_keys_and_samples_per_robot_slices_across_episo
     assert sample["is_init"][:, 1:].any()  # slices cross episode starts (5-step episodes, 8-step slices)
 
 
+def _stream_batch(n: int, steps: int, rewards: dict[tuple[int, int], float], first: int = 0) -> TensorDict:
+    """A collector-like ``[n, steps]`` batch whose observation is (step index from ``first``, robot), with the given
+    rewards at (robot, step in this batch)."""
+    tick = torch.arange(first, first + steps, dtype=torch.float32).expand(n, steps)
+    robot = torch.arange(n, dtype=torch.float32)[:, None].expand(n, steps)
+    reward = torch.zeros(n, steps, 1)
+    for (r, t), value in rewards.items():
+        reward[r, t] = value
+    flag = torch.zeros(n, steps, 1, dtype=torch.bool)
+    return TensorDict({"action": torch.zeros(n, steps, 2), "is_init": flag.clone(),
+                       ("next", "observation"): torch.stack([tick, robot, torch.zeros_like(tick)], -1),
+                       ("next", "reward"): reward, ("next", "done"): flag.clone(),
+                       ("next", "terminated"): flag.clone(), ("next", "truncated"): flag.clone()}, [n, steps])
+
+
+def test_reward_replay_fraction_draws_slices_around_positive_rewards():
+    """algo.reward_replay_fraction: that share of the slices holds a stored positive reward, still one robot's
+    contiguous stream; the other slices come from the uniform sampler; 0 changes nothing; bad values are named."""
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="algo.reward_replay_fraction"):
+        debug_config(reward_replay_fraction=1.0)
+    algo = make_algo(TinyNavEnv(num_robots=4), reward_replay_fraction=0.5, batch_size=8)
+    buffer, t = algo.make_replay_buffer(), algo.cfg.seq_len
+    buffer.extend(_stream_batch(4, 40, {}))
+    plain = buffer.sample().reshape(-1, t)  # no positive reward stored yet: uniform slices only
+    assert plain.shape[0] == 8 and not (plain["next", "reward"] > 0).any()
+    buffer.extend(_stream_batch(4, 40, {(1, 10): 100.0, (3, 33): 100.0}, first=40))  # rows 50 and 73, robots 1, 3
+    uniform = make_algo(TinyNavEnv(num_robots=4), batch_size=8).make_replay_buffer()
+    uniform.extend(_stream_batch(4, 40, {}))
+    uniform.extend(_stream_batch(4, 40, {(1, 10): 100.0, (3, 33): 100.0}, first=40))
+    places, biased_hits, uniform_hits = set(), 0, 0
+    for _ in range(20):
+        sample = buffer.sample().reshape(-1, t)
+        tick, robot = sample["next", "observation"][..., 0], sample["next", "observation"][..., 1]
+        assert (tick.diff(dim=-1) == 1).all() and (robot == robot[:, :1]).all()  # contiguous, one robot each
+        rewarded = (sample["next", "reward"][..., 0] > 0)
+        assert rewarded[:4].any(dim=1).all()  # the first half of the slices hold a goal reward ...
+        places |= set(rewarded[:4].float().argmax(dim=1).tolist())  # ... at varying places in the slice
+        assert set(robot[:4, 0].tolist()) <= {1.0, 3.0}
+        biased_hits += int(rewarded.any(dim=1).sum())
+        uniform_hits += int((uniform.sample().reshape(-1, t)["next", "reward"] > 0).any(dim=1).sum())
+    assert len(places) >= 3 and biased_hits >= 80 and uniform_hits < 40  # uniform: ~1 slice in 40 holds one
+
+
 def test_replay_rejects_unbatched_data():
     buffer = make_algo().make_replay_buffer()
     with pytest.raises(ValueError, match="num_robots, time"):

@@ -71,6 +71,7 @@ seq_len: 64
 train_ratio: 512
 replay_capacity: 500000
 prefill_steps: 500
+reward_replay_fraction: 0.0   # >0: that share of the slices is drawn around stored goal rewards (not in the study)
 
 # execution (compile / CUDA graph: TorchRL's DreamerV3OptimizationStepper; cudagraph needs CUDA)
 compile_train_step: false

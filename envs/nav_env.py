@@ -145,24 +145,20 @@ class NavEnvConfig:
             raise ValueError(f"env.lidar_noise_std: must be >= 0, got {self.lidar_noise_std!r}")
         if self.ray_threads < 0:
             raise ValueError(f"env.ray_threads: must be >= 0, got {self.ray_threads!r}")
-        if int(self.sim_processes) != self.sim_processes or not 1 <= self.sim_processes <= self.num_robots:
-            raise ValueError(f"env.sim_processes: must be an integer in [1, num_robots={self.num_robots}], "
-                             f"got {self.sim_processes!r}")
-        if int(self.sim_threads) != self.sim_threads or not 1 <= self.sim_threads <= self.num_robots:
-            raise ValueError(f"env.sim_threads: must be an integer in [1, num_robots={self.num_robots}], "
-                             f"got {self.sim_threads!r}")
-        if self.sim_threads > 1 and self.backend != "pybullet":
-            raise ValueError(f"env.sim_threads: only the 'pybullet' backend runs worlds in threads, got "
-                             f"{self.sim_threads} with backend {self.backend!r} (use 1)")
+        # the two ways of splitting the PyBullet robots over cores, and what each one runs
+        for name, runs in (("sim_processes", "runs in worker processes"), ("sim_threads", "runs worlds in threads")):
+            count = getattr(self, name)
+            if int(count) != count or not 1 <= count <= self.num_robots:
+                raise ValueError(f"env.{name}: must be an integer in [1, num_robots={self.num_robots}], got {count!r}")
+            if count > 1 and self.backend != "pybullet":
+                raise ValueError(f"env.{name}: only the 'pybullet' backend {runs}, got {count} with backend "
+                                 f"{self.backend!r} (use 1)")
         if self.sim_threads > 1 and self.sim_processes > 1:
             raise ValueError(f"env.sim_threads: {self.sim_threads} threads and env.sim_processes: "
                              f"{self.sim_processes} processes cannot be combined; set one of them to 1")
         if self.sim_threads > 1 and self.ray_api == "python":
             raise ValueError("env.sim_threads: threads run side by side only through Bullet's C API; "
                              "env.ray_api='python' would make them take turns (use 'auto' or 'c')")
-        if self.sim_processes > 1 and self.backend != "pybullet":
-            raise ValueError(f"env.sim_processes: only the 'pybullet' backend runs in worker processes, got "
-                             f"{self.sim_processes} with backend {self.backend!r} (use 1)")
         return self
 
 

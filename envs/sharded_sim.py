@@ -37,7 +37,7 @@ import torch.multiprocessing as mp
 from tb3nav.envs.simulator import NavSimulator
 from tb3nav.envs.stages import Stage
 
-__all__ = ["ShardedSimulator", "shard_bounds", "check_split"]
+__all__ = ["ShardedSimulator", "shard_bounds", "split_by_shard", "check_split"]
 
 #: seconds to wait for a worker's reply before calling it dead (building a world of 64 robots takes ~2 s).
 REPLY_TIMEOUT = 120.0
@@ -52,6 +52,15 @@ def shard_bounds(num_robots: int, processes: int) -> list[tuple[int, int]]:
         bounds.append((start, stop))
         start = stop
     return bounds
+
+
+def split_by_shard(ids: torch.Tensor, rows: torch.Tensor, bounds: list[tuple[int, int]]):
+    """``(shard, local ids, rows)`` for every shard of ``bounds`` holding some of the robots ``ids`` (``rows``: one
+    per id, e.g. their poses)."""
+    for shard, (start, stop) in enumerate(bounds):
+        mine = (ids >= start) & (ids < stop)
+        if bool(mine.any()):
+            yield shard, ids[mine] - start, rows[mine]
 
 
 def check_split(field: str, unit: str, count, num_robots, device) -> None:
@@ -206,11 +215,9 @@ class ShardedSimulator(NavSimulator):
         ids, poses = self._checked_poses(ids, poses)
         self._finish()
         busy = []
-        for conn, (start, stop) in zip(self._conns, self.bounds):
-            mine = (ids >= start) & (ids < stop)
-            if bool(mine.any()):
-                conn.send(("set_poses", (ids[mine] - start, poses[mine].clone())))
-                busy.append(conn)
+        for shard, local_ids, shard_poses in split_by_shard(ids, poses, self.bounds):
+            self._conns[shard].send(("set_poses", (local_ids, shard_poses)))
+            busy.append(self._conns[shard])
         # no wait here: the env's reset reads nothing back, and the next command or read waits for these replies
         self._pending = busy
         if busy:

@@ -33,7 +33,8 @@ from concurrent.futures import ThreadPoolExecutor
 import torch
 
 from tb3nav.envs.pybullet_sim import PyBulletSimulator
-from tb3nav.envs.sharded_sim import check_split, shard_bounds
+from tb3nav.envs.bullet_capi import capi_unavailable_reason
+from tb3nav.envs.sharded_sim import check_split, shard_bounds, split_by_shard
 from tb3nav.envs.simulator import NavSimulator
 from tb3nav.envs.stages import Stage
 
@@ -59,6 +60,10 @@ class ThreadedSimulator(NavSimulator):
         self._shards: list[PyBulletSimulator] = []
         self._pool = None
         check_split("env.sim_threads", "threads", threads, num_robots, device)
+        reason = capi_unavailable_reason()
+        if reason is not None:
+            raise ValueError(f"env.sim_threads: threads run side by side only through Bullet's C API, which releases "
+                             f"the GIL ({reason}); use env.sim_threads=1")
         super().__init__(stage, num_robots, beam_angles, device="cpu")
         self.threads = threads
         self.motion = motion
@@ -67,11 +72,8 @@ class ThreadedSimulator(NavSimulator):
             for start, stop in self.bounds:
                 self._shards.append(PyBulletSimulator(stage, stop - start, self.beam_angles, motion=motion,
                                                       physics_dt=physics_dt, ray_threads=1, ray_api="c"))
-        except ValueError as err:
+        except Exception:
             self.close()
-            if "env.ray_api" in str(err):
-                raise ValueError(f"env.sim_threads: threads run side by side only through Bullet's C API, which "
-                                 f"releases the GIL ({err}); use env.sim_threads=1") from None
             raise
         self.clearance_cap = self._shards[0].clearance_cap
         self.ray_api = "c"  # what every world's rays go through (PyBulletSimulator.ray_api)
@@ -88,11 +90,9 @@ class ThreadedSimulator(NavSimulator):
     # ------------------------------------------------------------------ NavSimulator
     def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
         ids, poses = self._checked_poses(ids, poses)
-        for shard, (start, stop) in zip(self._shards, self.bounds):
-            mine = (ids >= start) & (ids < stop)
-            if bool(mine.any()):
-                shard.set_poses(ids[mine] - start, poses[mine])
-                self._scan = None
+        for shard, local_ids, shard_poses in split_by_shard(ids, poses, self.bounds):
+            self._shards[shard].set_poses(local_ids, shard_poses)
+            self._scan = None
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
         linear, angular = self._checked_velocities(linear, angular, duration)

@@ -469,7 +469,8 @@ def test_yaml_presets_compose_and_inherit():
     assert replay == (16, 64, 512, 500)
     assert small_cfg.name == "dreamerv3_small" and small_cfg.builder == study_cfg.builder
     assert (small_cfg.deter, small_cfg.stoch, small_cfg.encoder_layers, small_cfg.head_units) == (128, 8, 3, 128)
-    assert small_cfg.train_ratio == 32 and small_cfg.model_lr == study_cfg.model_lr
+    assert (small_cfg.train_ratio, small_cfg.seq_len, small_cfg.lr_warmup_steps) == (64, 32, 0)
+    assert small_cfg.model_lr == 3e-4 and small_cfg.reco_part_weights == {"goal": 100.0}
     assert "debug" in small_cfg.presets
 
 

@@ -16,6 +16,9 @@ env:
   timeout: truncate
   real_time: false
   ray_threads: 0
+  ray_api: auto
+  sim_processes: 1
+  sim_threads: 1
   device: cpu
 algo:
   deter: 128
@@ -87,17 +90,18 @@ algo:
   lambda_reward: 1.0
   lambda_continue: 1.0
   replay_value_loss_weight: 0.3
-  model_lr: 0.0001
+  model_lr: 0.0003
   actor_lr: 0.0001
   critic_lr: 0.0001
   agc: 0.3
   optimizer_eps: 1.0e-20
-  lr_warmup_steps: 100
+  lr_warmup_steps: 0
   batch_size: 16
   seq_len: 32
   train_ratio: 64.0
   replay_capacity: 200000
   prefill_steps: 500
+  reward_replay_fraction: 0.25
   compile_train_step: false
   cudagraph: false
   rssm_scan_unroll: 8
@@ -107,7 +111,7 @@ logger:
   wandb_mode: offline
   project: tb3nav
   log_every: 1000
-  progress_bar: false
+  progress_bar: true
 train:
   total_env_steps: 20000
   frames_per_batch: 64
@@ -118,12 +122,12 @@ train:
   eval_gif: false
   eval_gif_frames: 300
   checkpoint_every: 5000
-  checkpoint_replay_buffer: false
+  checkpoint_replay_buffer: true
   resume: true
   algo_preset: null
   device: cpu
   threads: 1
 seed: 0
 runs_root: runs/bench
-run_name: dreamerv3_goal2/stage1-beams360-seed0
-run_dir: runs/bench/dreamerv3_goal2/stage1-beams360-seed0
+run_name: dv3s_lr3e-4_scaled/stage1-beams360-seed0
+run_dir: runs/bench/dv3s_lr3e-4_scaled/stage1-beams360-seed0

@@ -43,6 +43,8 @@ __all__ = ["NavEnvConfig", "TurtleBot3NavEnv", "make_env", "make_simulator", "OB
 OBSERVATION_KEYS = ("lidar", "goal", "prev_action")
 #: Per-step outcome flags (``[N, 1]`` bool), written next to the observation.
 INFO_KEYS = ("success", "collision", "timeout")
+#: Every ``[N, 1]`` bool flag of a step's output, in the column order of the env's outcome table.
+OUTCOME_COLUMNS = (*INFO_KEYS, "terminated", "truncated", "done")
 
 _CHOICES: dict[str, tuple] = {
     "beams": (10, 360),
@@ -261,6 +263,21 @@ class TurtleBot3NavEnv(EnvBase):
         self._velocity_scale = torch.tensor(
             [cfg.max_linear_velocity, cfg.max_angular_velocity], dtype=torch.float64, device=dev
         )
+        # Rows: outcome 0 running, 1 success, 2 collision, 3 timeout (see _step); columns: OUTCOME_COLUMNS.
+        timeout_ends = "terminated" if cfg.timeout == "terminate" else "truncated"
+        self._outcome_flags = torch.tensor(
+            [[key in ends for key in OUTCOME_COLUMNS] for ends in (
+                (),
+                ("success", "terminated", "done"),
+                ("collision", "terminated", "done"),
+                ("timeout", timeout_ends, "done"),
+            )],
+            dtype=torch.bool, device=dev,
+        )
+        self._outcome_rewards = torch.tensor(
+            [[0.0], [self.task.reward_goal], [self.task.reward_collision], [self.task.reward_timeout]],
+            dtype=torch.float32, device=dev,
+        )
         # Every episode starts at the stage's start pose in a restored world, so the noise-free scan there is the
         # same for every robot and every episode: cast it once instead of re-scanning on each partial reset.
         all_ids = torch.arange(n, device=dev)
@@ -357,19 +374,13 @@ class TurtleBot3NavEnv(EnvBase):
             prev_obs = torch.tanh(prev)
         return lidar, goal, prev_obs
 
-    def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor]) -> TensorDict:
+    def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor], reward: torch.Tensor | None = None) -> TensorDict:
         # _new_unsafe: every entry is built here with the right batch size and device, so skip the checks.
-        return TensorDict._new_unsafe(
-            {
-                "observation": torch.cat([lidar, goal, prev], dim=-1),
-                "lidar": lidar,
-                "goal": goal,
-                "prev_action": prev,
-                **flags,
-            },
-            batch_size=self.batch_size,
-            device=self.device,
-        )
+        entries = {"observation": torch.cat([lidar, goal, prev], dim=-1), "lidar": lidar, "goal": goal,
+                   "prev_action": prev, **flags}
+        if reward is not None:
+            entries["reward"] = reward
+        return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
 
     def _validated_action(self, action: torch.Tensor | None) -> torch.Tensor:
         n = self.config.num_robots
@@ -438,33 +449,26 @@ class TurtleBot3NavEnv(EnvBase):
         self._ranges.copy_(self._observe_lidar(self.sim.scan().to(self.device)))
         polar = self._goal_polar(poses, self._goals)
 
-        # Checks in the study's order: goal, then collision, then timeout (turtle_env/turtle.py).
+        # Checks in the study's order: goal, then collision, then timeout (turtle_env/turtle.py): one outcome code
+        # per robot, 0 running, 1 success, 2 collision, 3 timeout, and every flag and reward read from a table by it
+        # (two lookups instead of ~20 small boolean ops: on the CPU each torch call costs several microseconds).
         success = polar[:, 0] < task.goal_radius
         if cfg.collision_check == "clearance":
             hit = self.sim.clearance().to(self.device) < task.collision_distance
         else:
             hit = (self._ranges.min(dim=-1).values < task.collision_distance) | self.sim.in_contact().to(self.device)
-        collision = hit & ~success
-        timeout = (self._steps >= self.max_steps) & ~(success | hit)
-        reward = success * task.reward_goal + collision * task.reward_collision + timeout * task.reward_timeout
-        if cfg.timeout == "terminate":
-            terminated, truncated = success | collision | timeout, torch.zeros_like(timeout)
-        else:
-            terminated, truncated = success | collision, timeout
-        flags = torch.stack([success, collision, timeout, terminated, truncated, terminated | truncated], dim=-1)
+        outcome = torch.where(success, 1, torch.where(hit, 2, (self._steps >= self.max_steps) * 3))
+        flags = torch.index_select(self._outcome_flags, 0, outcome)  # [N, 6]: the columns of OUTCOME_COLUMNS
+        reward = torch.index_select(self._outcome_rewards, 0, outcome)  # [N, 1]
 
         lidar, goal, prev = self._normalise(self._ranges, polar, action)
-        out = self._pack(
+        return self._pack(
             lidar,
             goal,
             prev,
-            {"success": flags[:, 0:1], "collision": flags[:, 1:2], "timeout": flags[:, 2:3]},
+            {key: flags[:, i : i + 1] for i, key in enumerate(OUTCOME_COLUMNS)},
+            reward=reward,
         )
-        out._set_str("reward", reward.to(torch.float32).unsqueeze(-1), validated=True, inplace=False)
-        out._set_str("terminated", flags[:, 3:4], validated=True, inplace=False)
-        out._set_str("truncated", flags[:, 4:5], validated=True, inplace=False)
-        out._set_str("done", flags[:, 5:6], validated=True, inplace=False)
-        return out
 
     def _pace(self) -> None:
         """Real-time mode: at most one step per control period of wall clock (the study's 6.67 Hz loop)."""

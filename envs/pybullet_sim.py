@@ -304,7 +304,9 @@ class PyBulletSimulator(NavSimulator):
                               f"({reason}); the LIDAR is slower but identical", RuntimeWarning, stacklevel=2)
             else:
                 self.ray_api = "c"
-        self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)
+        # numpy storage (unicycle_step and the scan run on numpy here), ``_poses`` a torch view of the same memory
+        self._poses_np = np.zeros((self.num_robots, 3), dtype=np.float64)
+        self._poses = torch.from_numpy(self._poses_np)
         self._poses[:] = torch.tensor(stage.start_pose, dtype=torch.float64)
         self._poses[:, 2] = torch.atan2(torch.sin(self._poses[:, 2]), torch.cos(self._poses[:, 2]))
         self._body_synced = np.zeros(self.num_robots, dtype=bool)  # kinematic: robot body at the stored pose?
@@ -479,7 +481,7 @@ class PyBulletSimulator(NavSimulator):
         linear, angular = self._checked_velocities(linear, angular, duration)
         self._clearance_cache = None
         if self.motion == "kinematic":
-            self._poses = unicycle_step(self._poses, linear, angular, float(duration))
+            self._poses_np[:] = unicycle_step(self._poses_np, linear.numpy(), angular.numpy(), float(duration))
             self._body_synced[:] = False
             return
         self._advance_dynamic(linear.numpy(), angular.numpy(), float(duration))
@@ -506,14 +508,14 @@ class PyBulletSimulator(NavSimulator):
             (x, y, _), (qx, qy, qz, qw) = p.getBasePositionAndOrientation(body, physicsClientId=cid)
             out[i] = (x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
         out[:, :2] -= self._offsets
-        self._poses = torch.from_numpy(out)
+        self._poses_np[:] = out
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
 
     def _lidar_origins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """LIDAR axis (x, y) in the stage frame and the headings, as numpy ``[N]`` arrays."""
-        x, y, th = self._poses.numpy().T
+        x, y, th = self._poses_np.T
         c, s = np.cos(th), np.sin(th)
         return x + c * self._mount_x - s * self._mount_y, y + s * self._mount_x + c * self._mount_y, th
 

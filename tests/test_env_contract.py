@@ -146,6 +146,28 @@ def test_goal_under_the_robot_is_a_success(backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("timeout", ["truncate", "terminate"])
+def test_outcomes_follow_the_studys_order_goal_collision_timeout(backend, timeout):
+    # Every robot reaches the step limit on this step; robots 0 and 1 stand with their LIDAR 0.13 m from stage 1's
+    # east wall (a collision) and robot 0's goal is 0.05 m away: the goal wins over the collision and the timeout,
+    # the collision over the timeout, and only robot 2 times out.
+    env = make(backend, stage="1", num_robots=3, max_steps=1, lidar_noise=False, timeout=timeout)
+    td = env.reset()
+    env.sim.set_poses(torch.tensor([0, 1]), torch.tensor([[2.25, 0.0, 0.0], [2.25, 0.0, 0.0]], dtype=torch.float64))
+    env.set_goals(torch.arange(3), torch.tensor([[2.2, 0.0], [-1.5, -1.5], [1.5, 1.5]]))
+    nxt = env.step(td.set("action", torch.zeros(3, 2)))["next"]
+    flags = {key: nxt[key].flatten().tolist() for key in ("success", "collision", "timeout", "terminated",
+                                                           "truncated", "done")}
+    timeout_terminates = timeout == "terminate"
+    assert flags == {"success": [True, False, False], "collision": [False, True, False],
+                     "timeout": [False, False, True], "terminated": [True, True, timeout_terminates],
+                     "truncated": [False, False, not timeout_terminates], "done": [True, True, True]}
+    assert nxt["reward"].flatten().tolist() == [100.0, -10.0, -10.0]
+    assert nxt["reward"].dtype == torch.float32 and nxt["reward"].shape == (3, 1)
+    env.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_straight_drive_moves_v_times_control_period(backend):
     env = make(backend, stage="1", num_robots=1, lidar_noise=False)
     td = env.reset()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -226,6 +227,21 @@ def test_set_poses_subset_leaves_the_others_and_wraps_yaw():
     mask = torch.tensor([True, False, False, False, True])
     sim.set_poses(mask, torch.zeros(2, 3, dtype=F64))
     assert torch.equal(sim.poses()[mask], torch.zeros(2, 3, dtype=F64))
+
+
+def test_unicycle_step_gives_the_same_poses_on_numpy_and_torch():
+    # The PyBullet backend integrates numpy arrays, the tensor backend torch tensors: one expression, both kinds.
+    gen = torch.Generator().manual_seed(3)
+    poses = (torch.rand(256, 3, generator=gen, dtype=F64) - 0.5) * torch.tensor([4.0, 4.0, 2 * math.pi], dtype=F64)
+    v = torch.rand(256, generator=gen, dtype=F64) * 0.22
+    w = (torch.rand(256, generator=gen, dtype=F64) * 2 - 1) * 2.84
+    w[:32] = 0.0  # the straight-line branch
+    w[32:40] = 1e-12
+    expected = unicycle_step(poses, v, w, 0.15)
+    got = unicycle_step(poses.numpy(), v.numpy(), w.numpy(), 0.15)
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == (256, 3)
+    assert np.abs(got - expected.numpy()).max() < 1e-12
+    assert np.all(np.abs(got[:, 2]) <= math.pi)
 
 
 def test_unicycle_motion_is_exact():

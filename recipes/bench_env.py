@@ -11,7 +11,9 @@ machine's PyBullet ray ceiling measured just before the record: this VM's speed 
 ``clearance()``), ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per
 step) and the environment (versions, threads, processes, load average: the machine is shared, so a loaded machine
 reads slower), plus ``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's C API, the default, or ``python``,
-``rayTestBatch``) and ``sim_threads``. The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic
+``rayTestBatch``), ``sim_threads``, ``code_commit`` (the git commit measured, ``+dirty`` with local changes) and, on
+the two-process records of TorchRL's modes, ``ratio_to_raw_processes`` (their rate over that of the two plain
+processes of the same run: the VM drifts, so compare that ratio across runs). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic
 for ``pybullet``; at N = 32 also through ``rayTestBatch`` (``env.ray_api=python``, the baseline of the C-API path in
 the same run) and with two worlds in two threads of the one process (``env.sim_threads=2``; there ``motion_ms``
 includes the scan, which the threads cast right after moving, and ``scan_ms`` is empty); kinematic 360 beams at
@@ -64,6 +66,23 @@ def _pybullet_version(mod) -> str | None:
         return version(mod.__name__)
     except Exception:  # noqa: BLE001
         return None
+
+
+def _code_commit() -> str | None:
+    """The git commit of the checkout this module runs from, ``+dirty`` when it has uncommitted changes; None outside
+    a git checkout (an installed wheel): each record names the code it measured, since the VM's speed drifts and
+    runs are compared across sessions."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{commit}+dirty" if dirty else commit or None
 
 
 def _timed_loop(fn, min_time: float, min_steps: int, max_time: float) -> tuple[int, float, float]:
@@ -335,6 +354,19 @@ def bench_collector_workers(backend, motion, stage, beams, robots, budget, commo
                     "ray_api": _default_ray_api()}, rates)
 
 
+def add_ratios_to_raw_processes(records: list[dict]) -> None:
+    """Give every two-process record of a TorchRL mode (``parallel_env``, ``sharded_sim``, ``collector_workers``) its
+    ``ratio_to_raw_processes``: its rate over that of the two plain processes with the same motion, beams and robots
+    in the same run. The VM's speed drifts by up to 2x between runs, so this ratio, not the rate, says what a mode's
+    plumbing costs."""
+    raw = {(r["motion"], r["beams"], r["robots"]): r["robot_steps_per_s"]
+           for r in records if r.get("mode") == "raw_processes"}
+    for rec in records:
+        base = raw.get((rec["motion"], rec["beams"], rec["robots"]))
+        if rec.get("processes", 1) > 1 and rec.get("mode") != "raw_processes" and base:
+            rec["ratio_to_raw_processes"] = round(rec["robot_steps_per_s"] / base, 3)
+
+
 def grid(quick: bool, backends: list[str]) -> list[tuple]:
     """(function, backend, motion, stage, beams, robots) of every measurement."""
     jobs = []
@@ -407,6 +439,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "torch_threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "quick": args.quick,
+        "code_commit": _code_commit(),
         **{f"{k}_version": v for k, v in _versions().items()},
     }
 
@@ -427,6 +460,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
               f"{rec['robot_steps_per_s']:>13,.0f} {cpu:>10} {scan:>8} {mot:>9} {rec['vs_gazebo']:>9,.0f} "
               f"{rec['load_avg_1min']:>5} {'-' if ceiling is None else f'{ceiling / 1e6:.2f}M':>7} "
               f"{rec.get('ray_api') or '-':>6}", flush=True)
+    add_ratios_to_raw_processes(records)
     if skipped:
         print(f"skipped backends that do not import: {', '.join(skipped)}", flush=True)
 

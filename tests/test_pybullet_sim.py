@@ -300,3 +300,41 @@ def test_bench_env_writes_the_required_fields(tmp_path):
     assert rec["ray_api"] in ("c", "python")
     threaded = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_sim_threads}
     assert threaded == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}
+
+
+def test_bench_env_records_name_the_code_they_measured(monkeypatch):
+    import re
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from tb3nav.recipes import bench_env
+
+    checkout = (Path(bench_env.__file__).resolve().parent.parent / ".git").exists() and shutil.which("git")
+    commit = bench_env._code_commit()
+    if checkout:
+        assert re.fullmatch(r"[0-9a-f]{7,40}(\+dirty)?", commit), commit
+    else:
+        assert commit is None
+
+    def no_git(*args, **kwargs):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(subprocess, "run", no_git)
+    assert bench_env._code_commit() is None
+
+
+def test_two_process_records_carry_their_ratio_to_plain_processes():
+    from tb3nav.recipes import bench_env
+
+    def rec(mode, rate, motion="kinematic", processes=2):
+        return {"mode": mode, "robot_steps_per_s": rate, "motion": motion, "beams": 360, "robots": 32,
+                "processes": processes}
+
+    records = [rec("single", 2000.0, processes=1), rec("collector_workers", 3000.0), rec("raw_processes", 4000.0),
+               rec("sharded_sim", 1000.0, motion="dynamic")]
+    bench_env.add_ratios_to_raw_processes(records)
+    assert records[1]["ratio_to_raw_processes"] == 0.75
+    assert "ratio_to_raw_processes" not in records[0]  # one process
+    assert "ratio_to_raw_processes" not in records[2]  # the baseline itself
+    assert "ratio_to_raw_processes" not in records[3]  # no dynamic plain-process run to compare with

@@ -374,7 +374,8 @@ class TurtleBot3NavEnv(EnvBase):
             prev_obs = torch.tanh(prev)
         return lidar, goal, prev_obs
 
-    def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor], reward: torch.Tensor | None = None) -> TensorDict:
+    def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor],
+              reward: torch.Tensor | None = None) -> TensorDict:
         # _new_unsafe: every entry is built here with the right batch size and device, so skip the checks.
         entries = {"observation": torch.cat([lidar, goal, prev], dim=-1), "lidar": lidar, "goal": goal,
                    "prev_action": prev, **flags}

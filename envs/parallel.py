@@ -16,10 +16,11 @@ spin-polls shared memory (``batched_envs.py``, ``_wait_for_workers``), which kee
 workers step. Measured here (kinematic, 360 beams, N = 32, 2 cores): 1,750 robot-steps/s through the spinning parent,
 1,726–1,972 with this one, 2,467–3,402 for two plain processes: sleeping frees the parent's core for other work but
 the remaining gap lies elsewhere in the ``ParallelEnv`` step (shared-memory copies, the reset path), not measured.
-Interleaved in one run (2026-12-15, three rounds of each, 360 beams, N = 32): this ``ParallelEnv`` reached 0.60–0.71 of
-two plain processes (2,026–2,164 against 2,982–3,403 robot-steps/s) and TorchRL's ``MultiSyncCollector`` over two
-single-env workers 0.81–0.92 (2,473–2,912), whose workers each spent 73 % of their time in the ray cast (sampled):
-for training on two cores, the collector's workers are the better of TorchRL's two ways.
+Interleaved in one run (2026-12-15, three rounds of each, 360 beams, N = 32): this ``ParallelEnv`` reached
+0.60–0.71 of two plain processes (2,026–2,164 against 2,982–3,403 robot-steps/s) and TorchRL's
+``MultiSyncCollector`` over two single-env workers 0.81–0.92 (2,473–2,912), whose workers each spent 73 % of their
+time in the ray cast (sampled): for training on two cores, the collector's workers are the better of TorchRL's two
+ways.
 """
 
 from __future__ import annotations

@@ -113,7 +113,7 @@ logger:
   log_every: 1000
   progress_bar: true
 train:
-  total_env_steps: 10000
+  total_env_steps: 30000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100

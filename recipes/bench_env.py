@@ -16,8 +16,8 @@ the two-process records of TorchRL's modes, ``ratio_to_raw_processes`` (their ra
 processes of the same run: the VM drifts, so compare that ratio across runs). The grid (stage 4): beams 10 and 360;
 N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``; at N = 32 also through ``rayTestBatch``
 (``env.ray_api=python``, the baseline of the C-API path in the same run) and with two worlds in two threads of the
-one process (``env.sim_threads=2``; there ``motion_ms`` includes the scan, which the threads cast right after moving, and ``scan_ms`` is empty); kinematic 360 beams at
-N = 32 also over two processes (TorchRL's ``MultiSyncCollector`` with two env workers;
+one process (``env.sim_threads=2``; there ``motion_ms`` includes the scan, which the threads cast right after
+moving, and ``scan_ms`` is empty); kinematic 360 beams at N = 32 also over two processes (TorchRL's ``MultiSyncCollector`` with two env workers;
 :func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL
 ``ParallelEnv`` of two batched envs of N/2 robots; one env whose simulator is split over two worker processes,
 ``env.sim_processes=2``, also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core

@@ -374,11 +374,12 @@ class TurtleBot3NavEnv(EnvBase):
             prev_obs = torch.tanh(prev)
         return lidar, goal, prev_obs
 
-    def _pack(self, lidar, goal, prev, flags: dict[str, torch.Tensor],
-              reward: torch.Tensor | None = None) -> TensorDict:
+    def _pack(self, lidar, goal, prev, flags: torch.Tensor, reward: torch.Tensor | None = None) -> TensorDict:
+        """The output tensordict; ``flags`` is ``[N, len(OUTCOME_COLUMNS)]`` bool, each column one ``[N, 1]`` entry
+        (separate keys, one allocation)."""
         # _new_unsafe: every entry is built here with the right batch size and device, so skip the checks.
         entries = {"observation": torch.cat([lidar, goal, prev], dim=-1), "lidar": lidar, "goal": goal,
-                   "prev_action": prev, **flags}
+                   "prev_action": prev, **{key: flags[:, i : i + 1] for i, key in enumerate(OUTCOME_COLUMNS)}}
         if reward is not None:
             entries["reward"] = reward
         return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
@@ -422,9 +423,7 @@ class TurtleBot3NavEnv(EnvBase):
             start = self._start_pose.expand(k, 3)
             polar = self._goal_polar(start, self._goals[ids])
             lidar, goal, prev = self._normalise(self._ranges[ids], polar, self._prev_action[ids])
-        # six false [N, 1] flags as columns of one tensor: separate memory each, one allocation
-        false = torch.zeros(n, len(INFO_KEYS) + 3, dtype=torch.bool, device=dev)
-        flags = {key: false[:, i : i + 1] for i, key in enumerate((*INFO_KEYS, "done", "terminated", "truncated"))}
+        flags = torch.zeros(n, len(OUTCOME_COLUMNS), dtype=torch.bool, device=dev)  # nothing has ended at a reset
         if k == n:
             return self._pack(lidar, goal, prev, flags)
         # A partial reset: only the masked rows are ever read. EnvBase.reset merges this output into its input with
@@ -463,13 +462,7 @@ class TurtleBot3NavEnv(EnvBase):
         reward = torch.index_select(self._outcome_rewards, 0, outcome)  # [N, 1]
 
         lidar, goal, prev = self._normalise(self._ranges, polar, action)
-        return self._pack(
-            lidar,
-            goal,
-            prev,
-            {key: flags[:, i : i + 1] for i, key in enumerate(OUTCOME_COLUMNS)},
-            reward=reward,
-        )
+        return self._pack(lidar, goal, prev, flags, reward=reward)
 
     def _pace(self) -> None:
         """Real-time mode: at most one step per control period of wall clock (the study's 6.67 Hz loop)."""

@@ -55,6 +55,7 @@ _CHOICES: dict[str, tuple] = {
     "collision_check": ("clearance", "paper"),
     "timeout": ("truncate", "terminate"),
     "ray_api": ("auto", "c", "python"),
+    "scan_kernel": ("matmul", "fused"),
 }
 
 
@@ -99,6 +100,10 @@ class NavEnvConfig:
             needs Bullet's C API, ``ray_api`` auto or c, which releases the GIL). Results identical to one world.
             1: one world.
         device: torch device of the env's tensors (``tensor`` backend: where it computes).
+        scan_kernel: ``tensor`` only: ``matmul`` (default: eager torch, the faster one at 360 beams on CPU) or
+            ``fused`` (one ``torch.compile`` kernel for the scan and the clearance, compiled when the env is built,
+            about 10 s on CPU: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, slower at 360; needs a C++ compiler,
+            or Triton on a GPU). See :class:`tb3nav.envs.tensor_sim.TensorSimulator`.
     """
 
     stage: str = "1"
@@ -122,6 +127,7 @@ class NavEnvConfig:
     sim_processes: int = 1
     sim_threads: int = 1
     device: str = "cpu"
+    scan_kernel: str = "matmul"
 
     def validate(self) -> "NavEnvConfig":
         """Raise ``ValueError`` naming the field and its allowed values for any bad option."""
@@ -155,6 +161,9 @@ class NavEnvConfig:
             if count > 1 and self.backend != "pybullet":
                 raise ValueError(f"env.{name}: only the 'pybullet' backend {runs}, got {count} with backend "
                                  f"{self.backend!r} (use 1)")
+        if self.scan_kernel != "matmul" and self.backend != "tensor":
+            raise ValueError(f"env.scan_kernel: {self.scan_kernel!r} is a kernel of the 'tensor' backend, got backend "
+                             f"{self.backend!r} (use 'matmul', the default, or backend 'tensor')")
         if self.sim_threads > 1 and self.sim_processes > 1:
             raise ValueError(f"env.sim_threads: {self.sim_threads} threads and env.sim_processes: "
                              f"{self.sim_processes} processes cannot be combined; set one of them to 1")
@@ -186,7 +195,7 @@ def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> 
             raise ValueError("env.motion: the tensor backend supports only 'kinematic'")
         from tb3nav.envs.tensor_sim import TensorSimulator
 
-        return TensorSimulator(stage, config.num_robots, angles, device=config.device)
+        return TensorSimulator(stage, config.num_robots, angles, device=config.device, scan_kernel=config.scan_kernel)
     raise ValueError(f"env.backend: {config.backend!r} is not one of 'pybullet', 'tensor'")
 
 

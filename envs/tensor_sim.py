@@ -41,6 +41,7 @@ restore. Stage 3's rotating wall is also taken at its initial yaw (its rotation 
 from __future__ import annotations
 
 import math
+import types
 
 import torch
 
@@ -55,6 +56,8 @@ CULL_CELL = 0.25
 _FAR = 1.0e6
 #: the largest footprint growth ``_contact`` supports (the near-box lists are built for it).
 MAX_CONTACT_MARGIN = 0.01
+#: what ``TensorSimulator(scan_kernel=...)`` accepts (see the class docstring).
+SCAN_KERNELS = ("matmul", "fused")
 #: default ray-casting chunk (elements of one float32 temporary) on CPU and on a GPU.
 CPU_CHUNK_ELEMENTS = 1 << 17  # per intra-op thread: best of 2^14..2^22 at 1 and 2 threads, 10 and 360 beams (measured)
 GPU_CHUNK_ELEMENTS = 1 << 27
@@ -138,6 +141,13 @@ class TensorSimulator(NavSimulator):
         chunk_elements: upper bound on the size of one ray-casting temporary (robots x candidate edges x beams);
             robots are processed in chunks of that size. Default: ``CPU_CHUNK_ELEMENTS`` per intra-op thread on CPU
             (the temporaries stay in cache: 2-4x faster than one big pass, measured), ``GPU_CHUNK_ELEMENTS`` elsewhere.
+            ``matmul`` kernel only.
+        scan_kernel: how :meth:`scan` casts: ``matmul`` (default: eager torch, one matrix product per chunk of
+            robots; the faster one on CPU at 360 beams) or ``fused`` (the same geometry as one ``torch.compile``
+            kernel, which also computes the clearance: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, 0.7x at
+            360, measured at N = 4096; it compiles on the first scan, about 10 s on CPU, once per stage and beam
+            count for every N >= 2, and needs a C++ compiler on CPU or Triton on a GPU). Ranges agree with
+            ``matmul`` to float32 rounding.
 
     Example:
         >>> from tb3nav.envs.stages import load_stage
@@ -158,6 +168,7 @@ class TensorSimulator(NavSimulator):
         device: str | torch.device = "cpu",
         ray_dtype: torch.dtype = torch.float32,
         chunk_elements: int | None = None,
+        scan_kernel: str = "matmul",
     ):
         if not isinstance(stage, Stage):
             raise ValueError(
@@ -175,6 +186,8 @@ class TensorSimulator(NavSimulator):
             isinstance(chunk_elements, bool) or not isinstance(chunk_elements, int) or chunk_elements < 1
         ):
             raise ValueError(f"chunk_elements: must be None or an int >= 1, got {chunk_elements!r}")
+        if scan_kernel not in SCAN_KERNELS:
+            raise ValueError(f"scan_kernel: {scan_kernel!r} is not one of {', '.join(map(repr, SCAN_KERNELS))}")
         try:
             device = torch.device(device)
         except (RuntimeError, TypeError) as err:
@@ -183,6 +196,8 @@ class TensorSimulator(NavSimulator):
             raise ValueError(f"device: {device} requested but CUDA is not available; use 'cpu'")
         super().__init__(stage, num_robots, beam_angles, device=device)
         self.ray_dtype = ray_dtype
+        self.scan_kernel = scan_kernel
+        self._compiled_scan = None  # the fused kernel, compiled on the first scan (see _fused_scan)
         if chunk_elements is None and device.type != "cpu":  # a GPU wants few, big launches
             chunk_elements = GPU_CHUNK_ELEMENTS
         self.chunk_elements = chunk_elements  # None: CPU_CHUNK_ELEMENTS per intra-op thread, decided per call
@@ -327,6 +342,8 @@ class TensorSimulator(NavSimulator):
         return self._poses.clone()
 
     def scan(self) -> torch.Tensor:
+        if self.scan_kernel == "fused":
+            return self._fused_scan()
         return self._scan_rows(self._poses)
 
     def clearance(self) -> torch.Tensor:
@@ -339,15 +356,7 @@ class TensorSimulator(NavSimulator):
 
     def _clearance(self, ox: torch.Tensor, oy: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """The clearance of LIDAR origins ``(ox, oy)`` in culling-grid ``cells``."""
-        # [N, 6, Kb]: one row gather from the per-cell table (advanced indexing of [M, 6] box rows costs 4x more)
-        boxes = torch.index_select(self._near_box_table, 0, cells)
-        # signed: negative inside a box (depth), and inside anything the clearance is 0, as in the PyBullet backend
-        dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes.unbind(1)).amin(1)
-        if self.num_cylinders:
-            cyl = self._cylinders
-            to_centre = torch.hypot(ox[:, None] - cyl[:, 0], oy[:, None] - cyl[:, 1])
-            dist = torch.minimum(dist, (to_centre - cyl[:, 2]).amin(1))
-        return dist.clamp(min=0.0, max=self.clearance_cap)
+        return _clearance_of(ox, oy, cells, self._near_box_table, self._cylinders, self.clearance_cap)
 
     def in_contact(self) -> torch.Tensor:
         """Footprint (base box and wheels) touching or overlapping any box or cylinder; touching counts."""
@@ -391,19 +400,23 @@ class TensorSimulator(NavSimulator):
 
     # ------------------------------------------------------------------ internals
     def _lidar_origins(self, poses: torch.Tensor):
-        x, y, yaw = poses.unbind(-1)
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        lx, ly = self.lidar_offset
-        return x + c * lx - s * ly, y + s * lx + c * ly, c, s
+        return _lidar_origins(poses, self.lidar_offset)
 
     def _cells(self, ox: torch.Tensor, oy: torch.Tensor) -> torch.Tensor:
-        """Culling-grid cell of each point; points outside the grid map to the extra empty cell."""
-        gx, gy = self._grid_shape
-        fx = torch.floor((ox - self._grid_origin[0]) / CULL_CELL)
-        fy = torch.floor((oy - self._grid_origin[1]) / CULL_CELL)
-        inside = (fx >= 0) & (fx < gx) & (fy >= 0) & (fy < gy)  # also False for NaN
-        cell = fx.clamp(0, gx - 1).to(torch.long) * gy + fy.clamp(0, gy - 1).to(torch.long)
-        return torch.where(inside, cell, torch.full_like(cell, gx * gy))
+        return _grid_cells(ox, oy, self._grid_origin, self._grid_shape)
+
+    def _fused_scan(self) -> torch.Tensor:
+        """``scan_kernel="fused"``: ranges and clearance of the current poses in one compiled call (the clearance is
+        cached for :meth:`clearance`, which the env reads this step)."""
+        if self._compiled_scan is None:
+            self._compiled_scan = _compile_private(_fused_scan_and_clearance)
+        ranges, clearance = self._compiled_scan(
+            self._poses, self.lidar_offset, self._grid_origin, self._grid_shape, self._ray_candidates, self._edge_columns,
+            self._near_box_table, self._cylinders, self._dot_rhs, self.range_min, self.range_max, self.clearance_cap,
+        )
+        if self._clearance_cache is None:
+            self._clearance_cache = clearance
+        return ranges
 
     def _scan_rows(self, poses: torch.Tensor) -> torch.Tensor:
         """Ranges ``[n, B]`` for the robots at ``poses`` ``[n, 3]``.
@@ -554,3 +567,97 @@ def _point_box_region_distance(px, py, boxes: torch.Tensor) -> torch.Tensor:
     qx = ((c * dx + s * dy).abs() - hx).clamp_min(0.0)
     qy = ((-s * dx + c * dy).abs() - hy).clamp_min(0.0)
     return torch.hypot(qx, qy)
+
+
+def _lidar_origins(poses: torch.Tensor, lidar_offset: tuple[float, float]):
+    """LIDAR origins ``(ox, oy)`` of robots at ``poses`` ``[n, 3]`` and the cosine and sine of their yaw."""
+    x, y, yaw = poses.unbind(-1)
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    lx, ly = lidar_offset
+    return x + c * lx - s * ly, y + s * lx + c * ly, c, s
+
+
+def _grid_cells(ox: torch.Tensor, oy: torch.Tensor, origin: tuple[float, float], shape: tuple[int, int]):
+    """Culling-grid cell of each point; points outside the grid map to the extra empty cell ``gx * gy``."""
+    gx, gy = shape
+    fx = torch.floor((ox - origin[0]) / CULL_CELL)
+    fy = torch.floor((oy - origin[1]) / CULL_CELL)
+    inside = (fx >= 0) & (fx < gx) & (fy >= 0) & (fy < gy)  # also False for NaN
+    cell = fx.clamp(0, gx - 1).to(torch.long) * gy + fy.clamp(0, gy - 1).to(torch.long)
+    return torch.where(inside, cell, torch.full_like(cell, gx * gy))
+
+
+def _clearance_of(ox, oy, cells, near_box_table, cylinders, cap: float) -> torch.Tensor:
+    """Exact planar distance from the points ``(ox, oy)`` in culling-grid ``cells`` to the nearest of their cell's
+    near boxes (``near_box_table`` ``[G + 1, 6, Kb]``) and every cylinder, 0 inside one, capped at ``cap``."""
+    # [N, 6, Kb]: one row gather from the per-cell table (advanced indexing of [M, 6] box rows costs 4x more)
+    boxes = torch.index_select(near_box_table, 0, cells)
+    # signed: negative inside a box (depth), and inside anything the clearance is 0, as in the PyBullet backend
+    dist = _point_box_signed_distance(ox[:, None], oy[:, None], boxes.unbind(1)).amin(1)
+    if cylinders.shape[0]:
+        to_centre = torch.hypot(ox[:, None] - cylinders[:, 0], oy[:, None] - cylinders[:, 1])
+        dist = torch.minimum(dist, (to_centre - cylinders[:, 2]).amin(1))
+    return dist.clamp(min=0.0, max=cap)
+
+
+def _compile_private(fn):
+    """``torch.compile(fn, dynamic=False)`` of a private copy of ``fn``.
+
+    torch.compile keeps one cache of graphs per code object, shared by every caller: a second simulator with other
+    shapes (N, beams, stage) would recompile it with symbolic shapes (stage 6 at 10 beams: 0.57 of the eager scan's
+    time instead of 0.44 static, measured), and past 8 graphs (``torch._dynamo.config.recompile_limit``) every call
+    silently runs eagerly. A copy with its own code object gives each simulator its own cache and one static graph
+    for its fixed shapes (a graph seen before comes from inductor's on-disk cache in a fraction of a second).
+    """
+    private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+    return torch.compile(private, dynamic=False)
+
+
+def _fused_scan_and_clearance(poses, lidar_offset, grid_origin, grid_shape, ray_candidates, edge_columns,
+                              near_box_table, cylinders, dot_rhs, range_min: float, range_max: float,
+                              clearance_cap: float):
+    """The ``fused`` scan kernel: ranges ``[n, B]`` (``dot_rhs``'s dtype) and clearance ``[n]`` of robots at ``poses``.
+
+    The same geometry as :meth:`TensorSimulator._scan_rows` (front faces of the cell's candidate edges, the
+    cylinders' entry roots, rays starting at ``range_min``), written as plain broadcast expressions over
+    ``[n, B, K]`` with boolean hit tests, for ``torch.compile`` to fuse into one loop nest: no ``[n, B, K]``
+    temporary is stored, which is what the eager path's matrix product and its chunks work around. The beam axis
+    comes before the edge axis so that the reduction over edges runs innermost (the other order compiled 3x
+    slower on this CPU, measured). Per-edge terms in float64, per-beam terms in the ray dtype, as in the eager path.
+    """
+    dt = dot_rhs.dtype
+    ox, oy, c, s = _lidar_origins(poses, lidar_offset)
+    cells = _grid_cells(ox, oy, grid_origin, grid_shape)
+    idx = ray_candidates[cells]  # [n, K]: the cell's candidate edges, padded with the never-hit far edge
+    ax, ay, ex, ey = (column[idx] for column in edge_columns.unbind(0))
+    rel_x, rel_y = ax - ox[:, None], ay - oy[:, None]
+    a_cross_b = rel_x * ey - rel_y * ex  # A x B = A x e (relative to the origin): < 0 on a front face
+    inv = torch.where(a_cross_b < 0, 1.0 / a_cross_b.clamp(max=-1e-300), 0.0)
+    cn, sn = c[:, None], s[:, None]
+    a_x, a_y = cn * rel_x + sn * rel_y, cn * rel_y - sn * rel_x  # A and e in the robot frame
+    e_x, e_y = cn * ex + sn * ey, cn * ey - sn * ex
+
+    def per_edge(v: torch.Tensor) -> torch.Tensor:  # [n, K] float64 -> [n, 1, K] ray dtype
+        return v.to(dt)[:, None, :]
+
+    chord_x, chord_y = per_edge(e_x * inv), per_edge(e_y * inv)
+    b_x, b_y = per_edge(a_x + e_x), per_edge(a_y + e_y)
+    a_x, a_y = per_edge(a_x), per_edge(a_y)
+    d_x, d_y = dot_rhs[0][:, None], dot_rhs[1][:, None]  # [B, 1]: the beams' directions (cos, sin)
+    inv_range = d_x * chord_y - d_y * chord_x  # d x chord = 1 / range for a hit
+    hit = (d_x * a_y - d_y * a_x >= 0) & (b_x * d_y - b_y * d_x >= 0) & (inv_range > 0)
+    hit &= inv_range <= 1.0 / range_min
+    ranges = torch.where(hit, inv_range, 0.0).amax(2).reciprocal()  # no hit: 1 / 0 = inf
+    if cylinders.shape[0]:
+        rel_cx, rel_cy = cylinders[:, 0] - ox[:, None], cylinders[:, 1] - oy[:, None]  # [n, C] float64
+        centre_x = per_edge(cn * rel_cx + sn * rel_cy)  # robot frame, [n, 1, C]
+        centre_y = per_edge(cn * rel_cy - sn * rel_cx)
+        along = d_x * centre_x + d_y * centre_y  # d . c
+        offset = (d_x * centre_y - d_y * centre_x).abs()  # |d x c|: the centre's distance from the beam's line
+        radius = cylinders[:, 2].to(dt)
+        disc = (radius - offset) * (radius + offset)  # (r - h)(r + h): no cancellation near tangency
+        entry = along - disc.clamp(min=0.0).sqrt()
+        entry = torch.where((disc >= 0) & (entry >= range_min), entry, float("inf"))
+        ranges = torch.minimum(ranges, entry.amin(2))
+    clearance = _clearance_of(ox, oy, cells, near_box_table, cylinders, clearance_cap)
+    return ranges.clamp(max=range_max), clearance

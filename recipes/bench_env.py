@@ -11,7 +11,8 @@ machine's PyBullet ray ceiling measured just before the record: this VM's speed 
 ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per step) and the
 environment (versions, threads, processes, load average: the machine is shared, so a loaded machine reads slower),
 plus ``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's C API, the default, or ``python``, ``rayTestBatch``),
-``sim_threads``, ``code_commit`` (the git commit measured, ``+dirty`` with local changes) and, on the two-process
+``sim_threads``, ``scan_kernel`` (the tensor backend's kernel: ``matmul``, or ``fused``, compiled, at N = 1024 and
+4096 in the same run), ``build_s`` (seconds to build the env, a compile included), ``code_commit`` (the git commit measured, ``+dirty`` with local changes) and, on the two-process
 records of TorchRL's modes, ``ratio_to_raw_processes`` (their rate over that of the two plain processes of the same
 run: the VM drifts, so compare that ratio across runs). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128;
 kinematic and dynamic for ``pybullet``; at N = 32 also through ``rayTestBatch`` (``env.ray_api=python``, the baseline
@@ -208,11 +209,13 @@ def _record(backend, motion, stage, beams, robots, processes, rate, steps, cpu_r
 
 
 def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api: str = "auto",
-                 sim_threads: int = 1) -> dict:
+                 sim_threads: int = 1, scan_kernel: str = "matmul") -> dict:
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
                        ray_threads=common["ray_threads"] if sim_threads == 1 else 1, ray_api=ray_api,
-                       sim_threads=sim_threads)
-    env = TurtleBot3NavEnv(cfg, seed=0)
+                       sim_threads=sim_threads, scan_kernel=scan_kernel)
+    started = time.perf_counter()
+    env = TurtleBot3NavEnv(cfg, seed=0)  # builds the world; with scan_kernel="fused" also compiles the kernel
+    build_s = time.perf_counter() - started
     try:
         rate, steps, cpu_rate, windows = _env_rate(env, *budget, repeats=common.get("repeats", REPEATS))
         sim_ms = _sim_ms(env.sim, robots, *budget)
@@ -222,8 +225,16 @@ def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api:
     finally:
         env.close()
     extra = {"mode": "single"} if sim_threads == 1 else {"mode": "sim_threads", "ray_threads": 1, "threads": 1}
+    kernel = scan_kernel if backend == "tensor" else None
     return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
-                   {**common, **extra, "ray_api": used, "sim_threads": sim_threads}, windows)
+                   {**common, **extra, "ray_api": used, "sim_threads": sim_threads, "scan_kernel": kernel,
+                    "build_s": round(build_s, 2)}, windows)
+
+
+def bench_fused_scan(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """:func:`bench_single` with the tensor backend's compiled kernel (``env.scan_kernel=fused``); ``build_s``
+    includes its compile."""
+    return bench_single(backend, motion, stage, beams, robots, budget, common, scan_kernel="fused")
 
 
 def bench_single_raytestbatch(backend, motion, stage, beams, robots, budget, common) -> dict:
@@ -392,6 +403,8 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
             for beams in (10, 360):
                 for n in robots:
                     jobs.append((bench_single, "tensor", "kinematic", stage, beams, n))
+                for n in (1024,) if quick else (1024, 4096):  # the compiled kernel, against the rows above
+                    jobs.append((bench_fused_scan, "tensor", "kinematic", stage, beams, n))
     return jobs
 
 
@@ -446,6 +459,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     records = []
     header = f"{'backend':9} {'motion':9} {'st':>2} {'beams':>5} {'N':>5} {'proc':>4} {'robot-steps/s':>13} " \
              f"{'per CPU-s':>10} {'scan ms':>8} {'motion ms':>9} {'x gazebo':>9} {'load':>5} {'ceiling':>7} {'rays':>6}"
+    # rays: how PyBullet cast (c / python); for the tensor backend, its scan kernel (matmul / fused)
     print(header, flush=True)
     for fn, backend, motion, stage, beams, robots in grid(args.quick, backends):
         # the machine's speed right now (it drifts): the empty-world ray ceiling, just before each measurement
@@ -459,7 +473,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"{backend:9} {motion:9} {stage:>2} {beams:>5} {robots:>5} {rec['processes']:>4} "
               f"{rec['robot_steps_per_s']:>13,.0f} {cpu:>10} {scan:>8} {mot:>9} {rec['vs_gazebo']:>9,.0f} "
               f"{rec['load_avg_1min']:>5} {'-' if ceiling is None else f'{ceiling / 1e6:.2f}M':>7} "
-              f"{rec.get('ray_api') or '-':>6}", flush=True)
+              f"{rec.get('ray_api') or rec.get('scan_kernel') or '-':>6}", flush=True)
     add_ratios_to_raw_processes(records)
     if skipped:
         print(f"skipped backends that do not import: {', '.join(skipped)}", flush=True)

@@ -220,6 +220,10 @@ def test_bad_inputs_raise_clear_errors():
         TurtleBot3NavEnv(motion="teleport")
     with pytest.raises(ValueError, match=r"env.backend"):
         TurtleBot3NavEnv(backend="gazebo")
+    with pytest.raises(ValueError, match=r"env.scan_kernel: 'loop' is not one of 'matmul', 'fused'"):
+        TurtleBot3NavEnv(backend="tensor", scan_kernel="loop")
+    with pytest.raises(ValueError, match=r"env.scan_kernel: 'fused' is a kernel of the 'tensor' backend"):
+        TurtleBot3NavEnv(backend="pybullet", scan_kernel="fused")
     with pytest.raises(ValueError, match=r"unknown option"):
         TurtleBot3NavEnv(stages="1")
     env = make("pybullet", num_robots=2)

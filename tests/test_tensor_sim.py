@@ -167,6 +167,33 @@ def test_scan_matches_float64_slab_reference_on_random_poses():
         assert float(err32[ref["edge_gap"] > 1e-5].max()) < 1e-3, f"stage {name} float32 grazing"
 
 
+@pytest.mark.parametrize("name,angles", [("2", gazebo_beam_angles()), ("6", beam_angles(10)[0])])
+def test_fused_kernel_matches_exact_geometry_and_the_matmul_kernel(name, angles):
+    """``scan_kernel="fused"`` (compiled; one compile per case): the float32 criteria of the matmul kernel against
+    exact geometry, on stage 2 (cylinders, 360 beams) and stage 6 (the most walls, 10 beams), in and around the
+    arena."""
+    stage = load_stage(name)
+    x0, x1, y0, y1 = stage.extent
+    u = torch.rand(96, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
+    poses = torch.stack([x0 - 1 + u[:, 0] * (x1 - x0 + 2), y0 - 1 + u[:, 1] * (y1 - y0 + 2), 6.3 * u[:, 2] - 3.15], -1)
+    fused, matmul = _sim(stage, poses, angles, scan_kernel="fused"), _sim(stage, poses, angles)
+    got = fused.scan()
+    assert got.dtype == torch.float32 and got.shape == (96, angles.numel())
+    ref = exact_ranges(stage, fused.poses(), angles)
+    err = (got.double() - ref["range"]).abs()
+    steep = (ref["edge_gap"] > 1e-5) & ~(ref["incidence_deg"] > 80)  # NaN (a miss) counts as steep
+    assert float(err[steep].max()) < 1e-5
+    assert float(err[ref["edge_gap"] > 1e-5].max()) < 1e-3
+    assert float((got - matmul.scan()).abs()[ref["edge_gap"] > 1e-7].max()) < 1e-5
+    # the clearance comes out of the same compiled call, cached for clearance(): the eager formula, to rounding
+    assert torch.allclose(fused.clearance(), matmul.clearance(), atol=1e-12, rtol=0)
+    fused.advance(torch.full((96,), 0.2), torch.full((96,), 0.5), 0.15)  # new poses, same compiled graph
+    matmul.set_poses(torch.arange(96), fused.poses())
+    clean = exact_ranges(stage, fused.poses(), angles)["edge_gap"] > 1e-7
+    assert float((fused.scan() - matmul.scan()).abs()[clean].max()) < 1e-5
+    assert torch.allclose(fused.clearance(), matmul.clearance(), atol=1e-12, rtol=0)
+
+
 def test_clearance_matches_analytic_distance():
     gen = torch.Generator().manual_seed(1)
     rot = Box("rot", (0.8, -0.6), (0.7, 0.2, 0.5), 0.9, 0.25)
@@ -329,12 +356,13 @@ def test_device_handling(device):
         ({"ray_dtype": torch.float16}, "ray_dtype"),
         ({"device": "tpu9"}, "device"),
         ({"chunk_elements": 0}, "chunk_elements"),
+        ({"scan_kernel": "loop"}, "scan_kernel: 'loop' is not one of 'matmul', 'fused'"),
         ({"stage": "4"}, "stage"),
     ],
 )
 def test_bad_arguments_name_the_field(kwargs, field):
     args = {"stage": load_stage("4"), "num_robots": 2, "beam_angles": beam_angles(10)[0], **kwargs}
-    extra = {k: args.pop(k) for k in ("ray_dtype", "device", "chunk_elements") if k in args}
+    extra = {k: args.pop(k) for k in ("ray_dtype", "device", "chunk_elements", "scan_kernel") if k in args}
     with pytest.raises(ValueError, match=field):
         TensorSimulator(args["stage"], args["num_robots"], args["beam_angles"], **extra)
 
@@ -349,3 +377,40 @@ def test_bad_call_arguments_raise():
         sim.advance(torch.zeros(2), torch.zeros(3), 0.15)
     with pytest.raises(ValueError, match="duration"):
         sim.advance(torch.zeros(3), torch.zeros(3), 0.0)
+
+
+def test_fused_kernel_env_steps_like_the_matmul_kernel():
+    """The same seed and actions through the env with either kernel: the same rewards, flags and poses (the
+    clearance, which decides collisions, is the same float64 formula), and the same scans but for float32 rounding."""
+    from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
+
+    envs = [TurtleBot3NavEnv(NavEnvConfig(stage="6", num_robots=96, beams=10, backend="tensor", scan_kernel=kernel),
+                             seed=4) for kernel in ("fused", "matmul")]
+    tds = [env.reset() for env in envs]
+    actions = torch.rand(40, 96, 2, generator=torch.Generator().manual_seed(6)) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+    ends = 0
+    for action in actions:
+        steps = [env.step_and_maybe_reset(td.set("action", action.clone())) for env, td in zip(envs, tds)]
+        (out_f, tds[0]), (out_m, tds[1]) = steps
+        for key in ("reward", "terminated", "truncated", "done", "success", "collision", "timeout"):
+            assert torch.equal(out_f["next", key], out_m["next", key]), key
+        assert torch.equal(out_f["next", "goal"], out_m["next", "goal"])
+        lidar_gap = (out_f["next", "lidar"] - out_m["next", "lidar"]).abs()
+        assert float(lidar_gap.max()) < 1e-5  # noise is drawn from the same generator in the same order
+        ends += int(out_f["next", "done"].sum())
+    assert torch.equal(envs[0].poses(), envs[1].poses())
+    assert ends > 0  # partial resets happened on the way
+    for env in envs:
+        env.close()
+
+
+def test_bench_env_measures_both_kernels_in_the_same_run():
+    from tb3nav.recipes import bench_env
+
+    jobs = bench_env.grid(quick=False, backends=["tensor"])
+    matmul = {(j[3], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single}
+    fused = {(j[3], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_fused_scan}
+    assert fused == {(s, b, n) for s in ("4", "6") for b in (10, 360) for n in (1024, 4096)}
+    assert fused <= matmul  # each compiled record has its eager baseline in the same run
+    rec = bench_env.bench_single("tensor", "kinematic", "1", 10, 2, (0.02, 2, 0.5), {"ray_threads": 0, "repeats": 1})
+    assert rec["scan_kernel"] == "matmul" and rec["build_s"] >= 0 and rec["robot_steps_per_s"] > 0

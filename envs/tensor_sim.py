@@ -26,6 +26,11 @@ with tensor algebra instead of a physics engine:
   footprint or of the clearance cap. Each robot gathers its cell's fixed-size candidate lists, so the shapes never
   depend on the data (no host synchronisation: the step runs unchanged on CUDA). The lists are conservative by
   construction, so culling changes no result.
+- **Fused kernel** (``scan_kernel="fused"``): the same geometry written as plain broadcast expressions over
+  ``[n, B, K]`` (:func:`_fused_scan_and_clearance`, the clearance included) and compiled by ``torch.compile`` into
+  one loop nest per simulator, so no ``[n, B, K]`` temporary is ever stored. On 2 CPU cores at N = 4096 it casts
+  10 beams 2.3-2.5x faster than the matrix product (whose cost at 10 beams is the per-edge passes over memory)
+  and 360 beams 0.7x as fast (there the matrix product's BLAS wins); measured, see ``results/bench_env.json``.
 - **Clearance**: exact planar distance from the LIDAR origin to the nearest box (in the box frame) or cylinder
   surface, 0 when the origin is inside an obstacle (as in the PyBullet backend), capped at
   :attr:`clearance_cap` = 0.5 m.
@@ -411,8 +416,9 @@ class TensorSimulator(NavSimulator):
         if self._compiled_scan is None:
             self._compiled_scan = _compile_private(_fused_scan_and_clearance)
         ranges, clearance = self._compiled_scan(
-            self._poses, self.lidar_offset, self._grid_origin, self._grid_shape, self._ray_candidates, self._edge_columns,
-            self._near_box_table, self._cylinders, self._dot_rhs, self.range_min, self.range_max, self.clearance_cap,
+            self._poses, self.lidar_offset, self._grid_origin, self._grid_shape, self._ray_candidates,
+            self._edge_columns, self._near_box_table, self._cylinders, self._dot_rhs, self.range_min, self.range_max,
+            self.clearance_cap,
         )
         if self._clearance_cache is None:
             self._clearance_cache = clearance

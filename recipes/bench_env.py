@@ -9,22 +9,22 @@ Writes a JSON list of records, one per (backend, motion, stage, beams, robots[, 
 machine's PyBullet ray ceiling measured just before the record: this VM's speed drifts by up to 2x), ``scan_ms`` /
 ``motion_ms`` / ``clearance_ms`` (one call of the simulator's ``scan()`` / ``advance()`` / ``clearance()``),
 ``vs_gazebo`` (the ratio to the study's ROS 2 + Gazebo loop, 6.67 steps/s: one robot, 0.15 s per step) and the
-environment (versions, threads, processes, load average: the machine is shared, so a loaded machine reads slower),
-plus ``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's C API, the default, or ``python``, ``rayTestBatch``),
-``sim_threads``, ``scan_kernel`` (the tensor backend's kernel: ``matmul``, or ``fused``, compiled, at N = 1024 and
-4096 in the same run), ``build_s`` (seconds to build the env, a compile included), ``code_commit`` (the git commit measured, ``+dirty`` with local changes) and, on the two-process
-records of TorchRL's modes, ``ratio_to_raw_processes`` (their rate over that of the two plain processes of the same
-run: the VM drifts, so compare that ratio across runs). The grid (stage 4): beams 10 and 360; N = 1, 8, 32, 128;
-kinematic and dynamic for ``pybullet``; at N = 32 also through ``rayTestBatch`` (``env.ray_api=python``, the baseline
-of the C-API path in the same run) and with two worlds in two threads of the one process (``env.sim_threads=2``; there
-``motion_ms`` includes the scan, which the threads cast right after moving, and ``scan_ms`` is empty); kinematic 360
-beams at N = 32 also over two processes (TorchRL's ``MultiSyncCollector`` with two env workers;
-:func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL ``ParallelEnv`` of two batched envs of N/2 robots; one env
-whose simulator is split over two worker processes, ``env.sim_processes=2``, also in dynamic mode; and two plain
-processes: PyBullet holds the GIL, so a second core needs a second process); ``tensor`` (when
-``tb3nav.envs.tensor_sim`` imports): N up to 4096 on stages 4 and 6. Each measurement runs for a time budget
-(``--min-time``, at least ``--min-steps`` steps, at most ``--max-time``), so the full grid takes a few minutes and
-``--quick`` well under one.
+environment (versions, threads, processes, load average: the machine is shared, so a loaded machine reads slower), plus
+``ray_api`` (how PyBullet's rays were cast: ``c``, Bullet's C API, the default, or ``python``, ``rayTestBatch``),
+``sim_threads``, ``scan_kernel`` (the tensor backend's kernel: ``matmul``, or ``fused``, compiled, at N = 1024 and 4096
+in the same run), ``build_s`` (seconds to build the env, a compile included), ``code_commit`` (the git commit measured,
+``+dirty`` with local changes) and, on the two-process records of TorchRL's modes, ``ratio_to_raw_processes`` (their
+rate over that of the two plain processes of the same run: the VM drifts, so compare that ratio across runs). The grid
+(stage 4): beams 10 and 360; N = 1, 8, 32, 128; kinematic and dynamic for ``pybullet``; at N = 32 also through
+``rayTestBatch`` (``env.ray_api=python``, the baseline of the C-API path in the same run) and with two worlds in two
+threads of the one process (``env.sim_threads=2``; there ``motion_ms`` includes the scan, which the threads cast right
+after moving, and ``scan_ms`` is empty); kinematic 360 beams at N = 32 also over two processes (TorchRL's
+``MultiSyncCollector`` with two env workers; :func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL ``ParallelEnv``
+of two batched envs of N/2 robots; one env whose simulator is split over two worker processes, ``env.sim_processes=2``,
+also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core needs a second process);
+``tensor`` (when ``tb3nav.envs.tensor_sim`` imports): N up to 4096 on stages 4 and 6. Each measurement runs for a time
+budget (``--min-time``, at least ``--min-steps`` steps, at most ``--max-time``), so the full grid takes a few minutes
+and ``--quick`` well under one.
 """
 
 from __future__ import annotations

@@ -387,7 +387,8 @@ def test_fused_kernel_env_steps_like_the_matmul_kernel():
     envs = [TurtleBot3NavEnv(NavEnvConfig(stage="6", num_robots=96, beams=10, backend="tensor", scan_kernel=kernel),
                              seed=4) for kernel in ("fused", "matmul")]
     tds = [env.reset() for env in envs]
-    actions = torch.rand(40, 96, 2, generator=torch.Generator().manual_seed(6)) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
+    unit = torch.rand(40, 96, 2, generator=torch.Generator().manual_seed(6))
+    actions = unit * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])  # over the whole action box
     ends = 0
     for action in actions:
         steps = [env.step_and_maybe_reset(td.set("action", action.clone())) for env, td in zip(envs, tds)]

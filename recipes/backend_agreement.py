@@ -8,7 +8,9 @@ noise off, by :class:`~tb3nav.envs.pybullet_sim.PyBulletSimulator` (``kinematic`
 :class:`~tb3nav.envs.tensor_sim.TensorSimulator`. The report per stage: max / p99 / p99.9 of the range differences;
 the max over rays meeting a surface within 60 degrees of head-on; the grazing tail (differences above 5 mm: count,
 max, incidence angles, round vs flat surfaces); miss mismatches (one backend reads ``range_max``, the other not);
-and each backend against :func:`exact_ranges`, an independent float64 slab / ray-circle caster written here.
+and each backend against :func:`exact_ranges`, an independent float64 slab / ray-circle caster written here; the
+tensor backend's compiled kernel (``scan_kernel="fused"``) too, against exact geometry and the default kernel, unless
+``--no-fused``.
 
 *Edge rays* pass within 1 mm of a box corner or of a cylinder's silhouette (tangent). There the backends may
 disagree by metres, not millimetres: Bullet's ray-triangle test accepts hits up to ~1e-4 of a triangle's size
@@ -201,9 +203,11 @@ def _quantiles(x: torch.Tensor) -> dict[str, float]:
     return {"max": float(x.max()), "p99": float(q[0]), "p99_9": float(q[1])}
 
 
-def compare_stage(stage_name: str, num_poses: int, seed: int = 0, batch: int = 64) -> dict:
+def compare_stage(stage_name: str, num_poses: int, seed: int = 0, batch: int = 64, fused: bool = False) -> dict:
     """Scan ``num_poses`` random free poses of one stage with both backends and exact geometry; return the figures
-    (and the raw tensors under ``"_raw"``, for tests)."""
+    (and the raw tensors under ``"_raw"``, for tests). ``fused``: also scan them with the tensor backend's compiled
+    kernel (``scan_kernel="fused"``, one compile per stage) and report it against exact geometry and the default
+    ``matmul`` kernel (``"fused_vs_exact"``, ``"fused_vs_matmul"``)."""
     from tb3nav.envs.pybullet_sim import PyBulletSimulator
     from tb3nav.envs.tensor_sim import TensorSimulator
 
@@ -219,6 +223,8 @@ def compare_stage(stage_name: str, num_poses: int, seed: int = 0, batch: int = 6
     finally:
         pybullet.close()
     ts = _scan_in_batches(TensorSimulator(stage, batch, angles), poses, batch)
+    fused_ranges = _scan_in_batches(TensorSimulator(stage, batch, angles, scan_kernel="fused"), poses, batch) \
+        if fused else None
     exact = exact_ranges(stage, poses, angles)
     ref, incidence, is_round = exact["range"], exact["incidence_deg"], exact["round"]
     clean = exact["edge_gap"] > EDGE_GAP_M
@@ -287,6 +293,20 @@ def compare_stage(stage_name: str, num_poses: int, seed: int = 0, batch: int = 6
         "_raw": {"poses": poses, "pybullet": pb, "tensor": ts, "exact": ref, "incidence_deg": incidence,
                  "round": is_round, "clean": clean, "free": free},
     }
+    if fused_ranges is not None:
+        steep = clean & ~(incidence > 80)  # NaN (a miss) counts as steep
+        to_exact = (fused_ranges - ref).abs()
+        report["fused_vs_exact"] = {
+            **{f"{k}_m": v for k, v in _quantiles(to_exact).items()},
+            "steep_max_m": float(to_exact[steep].max()) if steep.any() else 0.0,
+            "miss_mismatches": int(((fused_ranges >= rmax) != (ref >= rmax)).sum()),
+        }
+        to_matmul = (fused_ranges - ts).abs()
+        report["fused_vs_matmul"] = {
+            **{f"{k}_m": v for k, v in _quantiles(to_matmul).items()},
+            "clean_max_m": float(to_matmul[clean].max()) if clean.any() else 0.0,
+        }
+        report["_raw"]["fused"] = fused_ranges
     return report
 
 
@@ -296,6 +316,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--stages", default=",".join(known_stages()), help="comma-separated stage names")
     parser.add_argument("--out", default="results/backend_agreement.json")
+    parser.add_argument("--no-fused", action="store_true",
+                        help="skip the tensor backend's compiled kernel (scan_kernel=fused: one compile per stage)")
     args = parser.parse_args(argv)
     if args.poses < 1:
         raise ValueError(f"--poses: must be >= 1, got {args.poses}")
@@ -303,11 +325,12 @@ def main(argv: list[str] | None = None) -> dict:
     started = time.time()
     stages = []
     for name in args.stages.split(","):
-        rep = compare_stage(name.strip(), args.poses, seed=args.seed)
+        rep = compare_stage(name.strip(), args.poses, seed=args.seed, fused=not args.no_fused)
         rep.pop("_raw")
         stages.append(rep)
     result = {
-        "command": "python -m tb3nav.recipes.backend_agreement " + f"--poses {args.poses} --seed {args.seed}",
+        "command": "python -m tb3nav.recipes.backend_agreement " + f"--poses {args.poses} --seed {args.seed}"
+                   + (" --no-fused" if args.no_fused else ""),
         "beams": 360,
         "head_on_deg": HEAD_ON_DEG,
         "edge_gap_m": EDGE_GAP_M,

@@ -63,6 +63,16 @@ def test_tensor_ranges_agree_with_exact_geometry(stage_report):
     assert float(err[raw["clean"]].max()) < 1e-3
 
 
+def test_the_fused_kernel_is_reported_against_exact_geometry_and_matmul():
+    report = compare_stage("2", 64, seed=3, fused=True)  # stage 2: walls and cylinders; one compile
+    raw = report["_raw"]
+    err = (raw["fused"] - raw["exact"]).abs()
+    assert report["fused_vs_exact"]["max_m"] == pytest.approx(float(err.max()))
+    assert report["fused_vs_exact"]["steep_max_m"] < 1e-5 and report["fused_vs_exact"]["miss_mismatches"] == 0
+    assert report["fused_vs_matmul"]["clean_max_m"] < 1e-5
+    assert "fused_vs_exact" not in compare_stage("1", 8, seed=3)  # off unless asked
+
+
 @pytest.mark.parametrize("stage_name", ["2", "4", "6"])
 def test_same_actions_same_poses_contacts_and_clearance(stage_name):
     torch.set_num_threads(1)

@@ -84,14 +84,51 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [f"{prefix}: {a!r} vs {b!r}"]
 
 
+#: stands for "the schema has no such field" (None can be a default).
+_NO_DEFAULT = object()
+
+
+def _without_new_defaults(old: Mapping[str, Any], now: Mapping[str, Any], defaults: Mapping[str, Any],
+                          prefix: str = "") -> tuple[dict, list[str]]:
+    """``now`` without the keys that ``old`` lacks and that hold their schema default in ``now`` (fields added since
+    ``old`` was written, set to what the older code did), and the dotted names of those keys."""
+    kept, dropped = {}, []
+    for key, value in now.items():
+        name = f"{prefix}.{key}" if prefix else str(key)
+        default = defaults.get(key, _NO_DEFAULT) if isinstance(defaults, Mapping) else _NO_DEFAULT
+        if key not in old:
+            if default is not _NO_DEFAULT and value == default:
+                dropped.append(name)
+                continue
+            kept[key] = value
+        elif isinstance(value, Mapping) and isinstance(old[key], Mapping):
+            kept[key], inner = _without_new_defaults(old[key], value, default if isinstance(default, Mapping) else {},
+                                                     name)
+            dropped.extend(inner)
+        else:
+            kept[key] = value
+    return kept, dropped
+
+
 def check_compatible(state: Mapping[str, Any], *, algo_name: str, config_hash: str, config: Mapping[str, Any],
-                     path: str | os.PathLike) -> None:
-    """Raise :class:`CheckpointError` when ``state`` was written by another algorithm or another config."""
+                     path: str | os.PathLike, defaults: Mapping[str, Any] | None = None) -> list[str]:
+    """Raise :class:`CheckpointError` when ``state`` was written by another algorithm or another config.
+
+    ``defaults`` (:func:`tb3nav.platform.config.schema_defaults`): a field that the checkpoint's config lacks and that
+    holds its schema default now was added to the code after the checkpoint was written, and stands for what that
+    code did, so it does not block the resume (any other difference does). Returns the dotted names of such fields.
+    """
     if state["algo_name"] != algo_name:
         raise CheckpointError(
             f"checkpoint {str(path)!r} was written by algo {state['algo_name']!r}, this run is algo {algo_name!r}; "
             "use another run_dir"
         )
+    if state["config_hash"] != config_hash and defaults is not None:
+        from tb3nav.platform.config import config_hash as hash_of
+
+        trimmed, added = _without_new_defaults(state["config"], dict(config), defaults)
+        if added and hash_of(trimmed) == state["config_hash"]:
+            return added
     if state["config_hash"] != config_hash:
         from tb3nav.platform.config import HASH_EXCLUDED_KEYS
 
@@ -104,6 +141,7 @@ def check_compatible(state: Mapping[str, Any], *, algo_name: str, config_hash: s
             f"{config_hash}); differences (checkpoint vs now): {differences[:10]}; use another run_dir or the "
             "checkpoint's config"
         )
+    return []
 
 
 def env_generators(env: Any) -> dict[str, torch.Generator]:

@@ -30,7 +30,7 @@ import hashlib
 import importlib
 import importlib.util
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -49,6 +49,7 @@ __all__ = [
     "apply_algo_preset",
     "validate_config",
     "config_hash",
+    "schema_defaults",
     "HASH_EXCLUDED_KEYS",
 ]
 
@@ -285,3 +286,18 @@ def config_hash(resolved: dict) -> str:
             node.pop(last, None)
     text = json.dumps(relevant, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def schema_defaults(algo_name: str) -> dict:
+    """The schema default of every ``env``, ``train``, ``logger`` and ``algo`` field of a run of ``algo_name`` (its
+    registered schema; no algo part if it has none), as a nested dict of plain values. A field added to a schema after
+    a checkpoint was written is absent from that checkpoint's config; its default is what the older code did, which is
+    how :func:`tb3nav.platform.checkpoint.check_compatible` lets such a run resume."""
+    from tb3nav.envs.nav_env import NavEnvConfig
+
+    tree: dict[str, Any] = {"env": asdict(NavEnvConfig()), "train": asdict(TrainConfig()),
+                            "logger": asdict(LoggerConfig())}
+    schema = ALGO_SCHEMAS.get(algo_name)
+    if schema is not None:
+        tree["algo"] = asdict(schema())
+    return json.loads(json.dumps(tree, default=str))

@@ -62,7 +62,7 @@ from tb3nav.platform.checkpoint import (
     restore_rng,
     CHECKPOINT_FORMAT,
 )
-from tb3nav.platform.config import apply_algo_preset, config_hash, resolve_callable, validate_config
+from tb3nav.platform.config import apply_algo_preset, config_hash, resolve_callable, schema_defaults, validate_config
 from tb3nav.envs.render import save_gif
 from tb3nav.platform.evaluation import OUTCOMES, EvaluationResult, evaluate_policy
 from tb3nav.platform.metrics import MetricLogger, start_wandb
@@ -298,8 +298,11 @@ def _resume(run: Run) -> LoopState | None:
             f"{str(path)!r} exists but train.resume=false; use another run_dir (or delete it) to start afresh"
         )
     checkpoint = load_checkpoint(path)  # on CPU: RNG states must stay CPU tensors; modules copy to their device
-    check_compatible(checkpoint, algo_name=run.cfg.algo.name, config_hash=run.config_hash, config=run.resolved,
-                     path=path)
+    added = check_compatible(checkpoint, algo_name=run.cfg.algo.name, config_hash=run.config_hash,
+                             config=run.resolved, path=path, defaults=schema_defaults(run.cfg.algo.name))
+    if added:
+        log.info("%s predates the config fields %s; resuming with their defaults (what the code did then)",
+                 path, ", ".join(added))
     try:
         run.algo.load_state_dict(checkpoint["algorithm"])
     except Exception as error:

@@ -14,6 +14,7 @@ from tb3nav.platform.config import (
     config_hash,
     import_algorithm_modules,
     resolve_callable,
+    schema_defaults,
     validate_config,
 )
 
@@ -111,3 +112,35 @@ def test_config_hash_ignores_budget_and_logging_but_not_hyperparameters():
     )
     other = OmegaConf.to_container(compose_config(["env.beams=360"], algo=LINEAR_STEERING_CFG), resolve=True)
     assert config_hash(base) == config_hash(longer) != config_hash(other)
+
+
+def test_a_checkpoint_older_than_a_new_field_resumes_only_at_its_default():
+    """A field added to a schema after a checkpoint was written (here env.scan_kernel) is absent from its config: at
+    its default the run resumes (that is what the older code did); at any other value, or with another change, not."""
+    import copy
+
+    from tb3nav.platform.checkpoint import CheckpointError, check_compatible
+
+    now = OmegaConf.to_container(compose_config([], algo=LINEAR_STEERING_CFG), resolve=True)
+    old = copy.deepcopy(now)
+    del old["env"]["scan_kernel"]
+    state = {"algo_name": now["algo"]["name"], "config_hash": config_hash(old), "config": old}
+    defaults = schema_defaults(now["algo"]["name"])
+    assert defaults["env"]["scan_kernel"] == "matmul" and defaults["train"]["resume"] is True
+
+    def check(cfg, **kw):
+        return check_compatible(state, algo_name=cfg["algo"]["name"], config_hash=config_hash(cfg), config=cfg,
+                                path="last.pt", **kw)
+
+    assert check(now, defaults=defaults) == ["env.scan_kernel"]
+    assert check(old, defaults=defaults) == []  # the same config: nothing to explain
+    with pytest.raises(CheckpointError, match="env.scan_kernel"):
+        check(now)  # without the schema defaults every difference counts
+    fused = copy.deepcopy(now)
+    fused["env"]["scan_kernel"] = "fused"
+    with pytest.raises(CheckpointError, match=r"env.scan_kernel: '<absent>' vs 'fused'"):
+        check(fused, defaults=defaults)
+    wider = copy.deepcopy(now)
+    wider["env"]["beams"] = 360
+    with pytest.raises(CheckpointError, match="env.beams"):
+        check(wider, defaults=defaults)

@@ -102,7 +102,7 @@ class NavEnvConfig:
         device: torch device of the env's tensors (``tensor`` backend: where it computes).
         scan_kernel: ``tensor`` only: ``matmul`` (default: eager torch, the faster one at 360 beams on CPU) or
             ``fused`` (one ``torch.compile`` kernel for the scan and the clearance, compiled when the env is built,
-            about 10 s on CPU: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, slower at 360; needs a C++ compiler,
+            4-15 s on CPU: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, slower at 360; needs a C++ compiler,
             or Triton on a GPU). See :class:`tb3nav.envs.tensor_sim.TensorSimulator`.
     """
 

@@ -150,9 +150,9 @@ class TensorSimulator(NavSimulator):
         scan_kernel: how :meth:`scan` casts: ``matmul`` (default: eager torch, one matrix product per chunk of
             robots; the faster one on CPU at 360 beams) or ``fused`` (the same geometry as one ``torch.compile``
             kernel, which also computes the clearance: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, 0.7x at
-            360, measured at N = 4096; it compiles on the first scan, about 10 s on CPU, once per stage and beam
-            count for every N >= 2, and needs a C++ compiler on CPU or Triton on a GPU). Ranges agree with
-            ``matmul`` to float32 rounding.
+            360, measured at N = 4096; it compiles on the first scan, 4-15 s on CPU, once per simulator, with a
+            graph seen before back from inductor's on-disk cache in under a second, and needs a C++ compiler on CPU
+            or Triton on a GPU). Ranges agree with ``matmul`` to float32 rounding.
 
     Example:
         >>> from tb3nav.envs.stages import load_stage

@@ -20,6 +20,7 @@ env:
   sim_processes: 1
   sim_threads: 1
   device: cpu
+  scan_kernel: matmul
 algo:
   deter: 128
   hidden: 128
@@ -113,7 +114,7 @@ logger:
   log_every: 1000
   progress_bar: true
 train:
-  total_env_steps: 20000
+  total_env_steps: 40000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100

@@ -36,6 +36,7 @@ from torchrl.envs import EnvBase
 
 from tb3nav.envs.simulator import NavSimulator, beam_angles
 from tb3nav.envs.stages import Stage, known_stages, load_stage, robot_facts, sample_goals, task_facts
+from tb3nav.envs.tensor_sim import SCAN_KERNELS, TensorSimulator
 
 __all__ = ["NavEnvConfig", "TurtleBot3NavEnv", "make_env", "make_simulator", "OBSERVATION_KEYS", "INFO_KEYS"]
 
@@ -55,7 +56,7 @@ _CHOICES: dict[str, tuple] = {
     "collision_check": ("clearance", "paper"),
     "timeout": ("truncate", "terminate"),
     "ray_api": ("auto", "c", "python"),
-    "scan_kernel": ("matmul", "fused"),
+    "scan_kernel": SCAN_KERNELS,
 }
 
 
@@ -193,8 +194,6 @@ def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> 
     if config.backend == "tensor":
         if config.motion != "kinematic":
             raise ValueError("env.motion: the tensor backend supports only 'kinematic'")
-        from tb3nav.envs.tensor_sim import TensorSimulator
-
         return TensorSimulator(stage, config.num_robots, angles, device=config.device, scan_kernel=config.scan_kernel)
     raise ValueError(f"env.backend: {config.backend!r} is not one of 'pybullet', 'tensor'")
 

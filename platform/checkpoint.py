@@ -95,7 +95,7 @@ def _without_new_defaults(old: Mapping[str, Any], now: Mapping[str, Any], defaul
     kept, dropped = {}, []
     for key, value in now.items():
         name = f"{prefix}.{key}" if prefix else str(key)
-        default = defaults.get(key, _NO_DEFAULT) if isinstance(defaults, Mapping) else _NO_DEFAULT
+        default = defaults.get(key, _NO_DEFAULT)
         if key not in old:
             if default is not _NO_DEFAULT and value == default:
                 dropped.append(name)
@@ -123,25 +123,24 @@ def check_compatible(state: Mapping[str, Any], *, algo_name: str, config_hash: s
             f"checkpoint {str(path)!r} was written by algo {state['algo_name']!r}, this run is algo {algo_name!r}; "
             "use another run_dir"
         )
-    if state["config_hash"] != config_hash and defaults is not None:
-        from tb3nav.platform.config import config_hash as hash_of
+    if state["config_hash"] == config_hash:
+        return []
+    from tb3nav.platform.config import HASH_EXCLUDED_KEYS
+    from tb3nav.platform.config import config_hash as hash_of
 
+    if defaults is not None:
         trimmed, added = _without_new_defaults(state["config"], dict(config), defaults)
         if added and hash_of(trimmed) == state["config_hash"]:
             return added
-    if state["config_hash"] != config_hash:
-        from tb3nav.platform.config import HASH_EXCLUDED_KEYS
-
-        differences = [
-            line for line in _diff(state["config"], dict(config))
-            if not any(line.startswith(key) for key in HASH_EXCLUDED_KEYS)
-        ]
-        raise CheckpointError(
-            f"checkpoint {str(path)!r} was written with another config (hash {state['config_hash']} vs "
-            f"{config_hash}); differences (checkpoint vs now): {differences[:10]}; use another run_dir or the "
-            "checkpoint's config"
-        )
-    return []
+    differences = [
+        line for line in _diff(state["config"], dict(config))
+        if not any(line.startswith(key) for key in HASH_EXCLUDED_KEYS)
+    ]
+    raise CheckpointError(
+        f"checkpoint {str(path)!r} was written with another config (hash {state['config_hash']} vs "
+        f"{config_hash}); differences (checkpoint vs now): {differences[:10]}; use another run_dir or the "
+        "checkpoint's config"
+    )
 
 
 def env_generators(env: Any) -> dict[str, torch.Generator]:

@@ -84,8 +84,10 @@ MAX_RAYS_PER_CALL = 16_383
 #: 0.15 m cylinders of stage 2, far inside the 1 mm asked of a head-on ray.
 CYLINDER_SIDES = 64
 #: ``rayTestBatch`` wakes a worker thread per call (60–80 µs on 2 cores, performance.md): below this many rays in a
-#: call, ``ray_threads=0`` casts serially because the worker costs more than it saves.
-SERIAL_RAY_BATCH = 1024
+#: call, ``ray_threads=0`` casts serially because the worker costs more than it saves. Measured on stage 4's world of
+#: 32 arena meshes (C API, 2 cores, serial vs ``numThreads=0``): 40 rays 82 vs 85-118 µs, 80 rays a wash (89-127 vs
+#: 106-127 µs), 160 rays 287 vs 219-233 µs, 320 rays 431-557 vs 278-390 µs, 640 rays 1,133-1,162 vs 554-627 µs.
+SERIAL_RAY_BATCH = 128
 #: Solver iterations of the dynamic mode, as in the wheel-motor design measured in performance.md. Once up to speed a
 #: period tracks v·0.15 within ~3 %; the from-rest lag (first period ~70 % of v·0.15) shrinks to ~88 % with 50
 #: iterations at about twice the physics cost (measured here, N=32).
@@ -187,14 +189,22 @@ def _segments_of(boxes: np.ndarray) -> np.ndarray:
     return seg.reshape(*boxes.shape[:-2], -1, 4)
 
 
-def _distance_to_segments(px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Smallest planar distance from each point ``[N]`` to segments ``[S, 4]`` (shared) or ``[N, S, 4]`` (per point),
-    as ``[N]``."""
+def _segment_terms(seg: np.ndarray) -> tuple[np.ndarray, ...]:
+    """What :func:`_distance_to_segments` needs of segments ``[..., S, 4]`` (x0, y0, x1, y1): start, edge vector and
+    inverse squared length. The static walls' terms are computed once per world, not once per step."""
     x0, y0 = seg[..., 0], seg[..., 1]
     ex, ey = seg[..., 2] - x0, seg[..., 3] - y0
+    return x0, y0, ex, ey, 1.0 / (ex * ex + ey * ey)
+
+
+def _distance_to_segments(px: np.ndarray, py: np.ndarray, terms: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Smallest planar distance from each point ``[N]`` to segments given by :func:`_segment_terms` of ``[S, 4]``
+    (shared) or ``[N, S, 4]`` (per point), as ``[N]``."""
+    x0, y0, ex, ey, inv_len2 = terms
     dx, dy = px[:, None] - x0, py[:, None] - y0
-    t = (dx * ex + dy * ey) / (ex * ex + ey * ey)
-    np.clip(t, 0.0, 1.0, out=t)
+    t = (dx * ex + dy * ey) * inv_len2
+    # np.maximum/np.minimum in place: np.clip's Python wrapper costs ~5 µs a call on these small arrays (measured)
+    np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
     dx -= t * ex
     dy -= t * ey
     return np.sqrt((dx * dx + dy * dy).min(axis=1))
@@ -221,8 +231,9 @@ class PyBulletSimulator(NavSimulator):
         physics_dt: sub-step of the dynamic mode in seconds, in (0, 0.05]. Each :meth:`advance` runs
             ``round(duration / physics_dt)`` sub-steps of exactly ``duration / count`` so simulated time per control
             period is fixed. 1/60 s tracked the unicycle as well as 1/240 s; 1/30 s drifted in yaw (performance.md).
-        ray_threads: ``numThreads`` of ``rayTestBatch``: 0 lets Bullet use all cores (calls under 1,024 rays are
-            cast serially, as the worker's wake-up costs more than it saves there), 1 serial, k > 1 that many.
+        ray_threads: ``numThreads`` of ``rayTestBatch``: 0 lets Bullet use all cores (calls under
+            :data:`SERIAL_RAY_BATCH` = 128 rays are cast serially, as the worker's wake-up costs more than it saves
+            there), 1 serial, k > 1 that many.
         ray_api: ``"auto"`` (default), ``"c"`` or ``"python"``: how the ray batches reach Bullet (:data:`RAY_APIS`);
             ``"c"`` raises where Bullet's C API cannot be reached, ``"auto"`` then warns and uses ``rayTestBatch``.
             :attr:`ray_api` tells which one is in use.
@@ -311,6 +322,11 @@ class PyBulletSimulator(NavSimulator):
         self._poses[:, 2] = torch.atan2(torch.sin(self._poses[:, 2]), torch.cos(self._poses[:, 2]))
         self._body_synced = np.zeros(self.num_robots, dtype=bool)  # kinematic: robot body at the stored pose?
         self._clearance_cache: torch.Tensor | None = None
+        self._origins: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # the LIDAR's ray endpoints, [N, B, 3], refilled by every scan; z is the scan plane's, written once
+        self._ray_from = np.full((self.num_robots, len(self._beams), 3), self._scan_z, dtype=np.float64)
+        self._ray_to = self._ray_from.copy()
+        self._fractions = np.empty(self.num_robots * len(self._beams), dtype=np.float64)
         self.set_poses(torch.arange(self.num_robots), self._poses.clone())
 
     # ------------------------------------------------------------------ world
@@ -371,6 +387,7 @@ class PyBulletSimulator(NavSimulator):
                 circles.append((c.center[0], c.center[1], c.radius))
         self._static_boxes = np.asarray(planar_boxes, dtype=np.float64).reshape(-1, 5)
         self._static_segments = _segments_of(self._static_boxes)
+        self._static_segment_terms = _segment_terms(self._static_segments)
         self._circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
 
         mesh_shape = p.createCollisionShape(
@@ -451,23 +468,25 @@ class PyBulletSimulator(NavSimulator):
     # ------------------------------------------------------------------ NavSimulator
     def set_poses(self, ids: torch.Tensor, poses: torch.Tensor) -> None:
         ids, poses = self._checked_poses(ids, poses)
-        yaw = torch.atan2(torch.sin(poses[:, 2]), torch.cos(poses[:, 2]))
-        poses = torch.stack([poses[:, 0], poses[:, 1], yaw], dim=-1)
-        self._poses[ids] = poses
+        # numpy on the [k] rows: a partial reset runs on many steps, and each torch call costs several µs here
+        ids_np, poses_np = ids.numpy(), poses.numpy()
+        yaw = np.arctan2(np.sin(poses_np[:, 2]), np.cos(poses_np[:, 2]))
+        self._poses_np[ids_np, :2] = poses_np[:, :2]
+        self._poses_np[ids_np, 2] = yaw
+        self._poses_changed()
+        if self.motion == "kinematic":  # nothing is ever stepped in kinematic mode, so the free walls cannot have moved
+            self._body_synced[ids_np] = False
+            return
         cid = self._client
-        for i, (x, y, th) in zip(ids.tolist(), poses.tolist()):
-            if self.motion == "dynamic":
-                body = self._robots[i]
-                ox, oy = self._offsets[i]
-                p.resetBasePositionAndOrientation(body, (ox + x, oy + y, 0.0), _yaw_quaternion(th),
-                                                  physicsClientId=cid)
-                p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
-                for j in self._wheel_joints:
-                    p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
-                self._restore_free_walls(i)
-            else:  # nothing is ever stepped in kinematic mode, so the free walls cannot have moved
-                self._body_synced[i] = False
-        self._clearance_cache = None
+        for i, (x, y, th) in zip(ids_np.tolist(), self._poses_np[ids_np].tolist()):
+            body = self._robots[i]
+            ox, oy = self._offsets[i]
+            p.resetBasePositionAndOrientation(body, (ox + x, oy + y, 0.0), _yaw_quaternion(th),
+                                              physicsClientId=cid)
+            p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=cid)
+            for j in self._wheel_joints:
+                p.resetJointState(body, j, 0.0, 0.0, physicsClientId=cid)
+            self._restore_free_walls(i)
 
     def _restore_free_walls(self, copy: int) -> None:
         cid = self._client
@@ -479,7 +498,7 @@ class PyBulletSimulator(NavSimulator):
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
         linear, angular = self._checked_velocities(linear, angular, duration)
-        self._clearance_cache = None
+        self._poses_changed()
         if self.motion == "kinematic":
             self._poses_np[:] = unicycle_step(self._poses_np, linear.numpy(), angular.numpy(), float(duration))
             self._body_synced[:] = False
@@ -509,15 +528,26 @@ class PyBulletSimulator(NavSimulator):
             out[i] = (x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
         out[:, :2] -= self._offsets
         self._poses_np[:] = out
+        self._poses_changed()  # again: the origins must not be read between the step and this write
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
 
+    def _poses_changed(self) -> None:
+        """Forget what was computed from the robots' poses (and, in dynamic mode, the free walls'): call after every
+        write to ``_poses_np`` and every physics step."""
+        self._clearance_cache = None
+        self._origins = None
+
     def _lidar_origins(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """LIDAR axis (x, y) in the stage frame and the headings, as numpy ``[N]`` arrays."""
-        x, y, th = self._poses_np.T
-        c, s = np.cos(th), np.sin(th)
-        return x + c * self._mount_x - s * self._mount_y, y + s * self._mount_x + c * self._mount_y, th
+        """LIDAR axis (x, y) in the stage frame and the headings, as numpy ``[N]`` arrays; computed once per pose
+        state (:meth:`scan` and :meth:`clearance` both need them on every step)."""
+        if self._origins is None:
+            x, y, th = self._poses_np.T
+            c, s = np.cos(th), np.sin(th)
+            self._origins = (x + c * self._mount_x - s * self._mount_y, y + s * self._mount_x + c * self._mount_y,
+                             th.copy())
+        return self._origins
 
     def scan(self) -> torch.Tensor:
         lx, ly, th = self._lidar_origins()
@@ -526,17 +556,13 @@ class PyBulletSimulator(NavSimulator):
         c, s = np.cos(ang), np.sin(ang)
         wx = (lx + self._offsets[:, 0])[:, None]
         wy = (ly + self._offsets[:, 1])[:, None]
-        ray_from = np.empty((n, b, 3), dtype=np.float64)
-        ray_to = np.empty((n, b, 3), dtype=np.float64)
+        ray_from, ray_to, fractions = self._ray_from, self._ray_to, self._fractions
         ray_from[..., 0] = wx + self._range_min * c
         ray_from[..., 1] = wy + self._range_min * s
-        ray_from[..., 2] = self._scan_z
         ray_to[..., 0] = wx + self._range_max * c
         ray_to[..., 1] = wy + self._range_max * s
-        ray_to[..., 2] = self._scan_z
         ray_from = ray_from.reshape(n * b, 3)
         ray_to = ray_to.reshape(n * b, 3)
-        fractions = np.empty(n * b, dtype=np.float64)
         step = self._robots_per_call * b
         gc_was_enabled = gc.isenabled()
         gc.disable()  # the result is n*b small tuples: a gc pass in the middle of building them costs ~0.1 µs/ray
@@ -587,7 +613,7 @@ class PyBulletSimulator(NavSimulator):
         inside = np.zeros(self.num_robots, dtype=bool)
         # A point inside a box is at most min(hx, hy) from its edges, so only such near points need the inside test.
         if len(self._static_segments):
-            dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segments))
+            dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segment_terms))
             near = dist < self._static_boxes[:, 2:4].min(axis=1).max()
             if near.any():
                 inside[near] |= _inside_boxes(px[near], py[near], self._static_boxes)
@@ -597,7 +623,7 @@ class PyBulletSimulator(NavSimulator):
             inside |= (centre < self._circles[:, 2]).any(axis=1)
         if self.motion == "dynamic" and len(self._free_walls):
             planar = self._free_wall_planar()
-            dist = np.minimum(dist, _distance_to_segments(px, py, _segments_of(planar)))
+            dist = np.minimum(dist, _distance_to_segments(px, py, _segment_terms(_segments_of(planar))))
             inside |= _inside_boxes(px, py, planar)
         # The LIDAR axis inside an obstacle (only after a teleport or a deep push): nothing is farther from safe.
         dist[inside] = 0.0

@@ -41,6 +41,7 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.envs import EnvBase
 
 from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
 
@@ -104,17 +105,27 @@ def _timed_loop(fn, min_time: float, min_steps: int, max_time: float) -> tuple[i
 REPEATS = 3
 
 
+def _random_actions(env):
+    """A function drawing ``[N, 2]`` actions uniformly in the env's action box with one ``torch.rand``. The spec's own
+    ``rand()`` costs about 100 µs of Python per call at N = 32 (measured, a third of TorchRL's whole step machinery
+    there): that is the harness's cost, not the env's, and a trained policy does not pay it either."""
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    span = high - low
+    return lambda: torch.rand(low.shape, dtype=low.dtype, device=low.device).mul_(span).add_(low)
+
+
 def _env_rate(env, min_time: float, min_steps: int, max_time: float,
               repeats: int = REPEATS) -> tuple[float, int, float, list[float]]:
     """Robot-steps per wall second and per CPU second of ``step_and_maybe_reset`` with random actions (uniform over
-    the action spec): the medians over ``repeats`` consecutive timed windows, the steps of all windows, and every
-    window's wall rate."""
+    the action box, :func:`_random_actions`): the medians over ``repeats`` consecutive timed windows, the steps of all
+    windows, and every window's wall rate."""
     td = env.reset()
     state = {"td": td}
+    actions = _random_actions(env)
 
     def one_step():
         t = state["td"]
-        t["action"] = env.action_spec.rand()
+        t["action"] = actions()
         _, state["td"] = env.step_and_maybe_reset(t)
 
     for _ in range(3):  # warm-up: first-call allocations, lazy imports
@@ -231,6 +242,74 @@ def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api:
                     "build_s": round(build_s, 2)}, windows)
 
 
+class _ReplayEnv(EnvBase):
+    """An env with a real env's specs that replays that env's recorded step and reset outputs, optionally calling its
+    simulator's ``scan()`` on every step: what TorchRL's ``step_and_maybe_reset`` costs around a free env (``scan``
+    off), and around an env whose only work is its LIDAR (``scan`` on), with the real env's keys, dtypes and episode
+    ends, so with its rate of partial resets. No env built on this step machinery and this scan can beat the second
+    rate; the gap between it and the real env's rate is the env's own work (motion, clearance, goals, noise, outputs)."""
+
+    batch_locked = True
+
+    def __init__(self, env: TurtleBot3NavEnv, steps: int, scan: bool):
+        super().__init__(device=env.device, batch_size=env.batch_size)
+        self.observation_spec = env.observation_spec.clone()
+        self.action_spec = env.action_spec.clone()
+        self.reward_spec = env.reward_spec.clone()
+        self.full_done_spec = env.full_done_spec.clone()
+        self._sim = env.sim if scan else None
+        actions, td = _random_actions(env), env.reset()
+        self._reset_output = td.clone()
+        self._step_outputs = []
+        for _ in range(steps):
+            td["action"] = actions()
+            stepped, td = env.step_and_maybe_reset(td)
+            self._step_outputs.append(stepped["next"].clone())
+        self._next = 0
+
+    def _set_seed(self, seed):
+        pass
+
+    # Fresh copies: TorchRL may write into what a step returns (a partial reset merges into it), and a real env
+    # allocates its outputs on every step too.
+    def _reset(self, tensordict=None, **kwargs):
+        return self._reset_output.clone()
+
+    def _step(self, tensordict):
+        if self._sim is not None:
+            self._sim.scan()
+        out = self._step_outputs[self._next]
+        self._next = (self._next + 1) % len(self._step_outputs)
+        return out.clone()
+
+
+def bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, scan: bool = False) -> dict:
+    """``step_and_maybe_reset`` of :class:`_ReplayEnv` (``mode``: ``torchrl_floor``, or ``torchrl_floor_scan`` with
+    the real scan on every step), in the same run as the real env's record; ``scan_ms`` there is the real scan's."""
+    cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
+                       ray_threads=common["ray_threads"])
+    env = TurtleBot3NavEnv(cfg, seed=0)
+    try:
+        replay = _ReplayEnv(env, steps=400, scan=scan)
+        rate, steps, cpu_rate, windows = _env_rate(replay, *budget, repeats=common.get("repeats", REPEATS))
+        sim_ms = {k: None for k in ("scan_ms", "motion_ms", "clearance_ms", "scan_cpu_ms", "motion_cpu_ms",
+                                    "clearance_cpu_ms")}
+        if scan:
+            n, t, cpu = _timed_loop(env.sim.scan, budget[0] / 2, max(budget[1] // 2, 2), budget[2] / 2)
+            sim_ms.update(scan_ms=1e3 * t / n, scan_cpu_ms=1e3 * cpu / n)
+        used = env.sim.ray_api
+    finally:
+        env.close()
+    return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
+                   {**common, "mode": "torchrl_floor_scan" if scan else "torchrl_floor", "ray_api": used,
+                    "sim_threads": 1, "scan_kernel": None}, windows)
+
+
+def bench_torchrl_floor_scan(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """:func:`bench_torchrl_floor` with the real env's scan on every step."""
+    return bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, scan=True)
+
+
 def bench_fused_scan(backend, motion, stage, beams, robots, budget, common) -> dict:
     """:func:`bench_single` with the tensor backend's compiled kernel (``env.scan_kernel=fused``); ``build_s``
     includes its compile."""
@@ -288,8 +367,9 @@ def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, qu
     env = TurtleBot3NavEnv(cfg, seed=seed)
     try:
         td = env.reset()
+        actions = _random_actions(env)
         for _ in range(3):
-            td["action"] = env.action_spec.rand()
+            td["action"] = actions()
             _, td = env.step_and_maybe_reset(td)
         while time.time() < start_at:  # both workers measure over the same wall-clock window
             time.sleep(0.001)
@@ -297,7 +377,7 @@ def _raw_worker(cfg: NavEnvConfig, seed: int, budget: tuple, start_at: float, qu
 
         def one_step():
             t = state["td"]
-            t["action"] = env.action_spec.rand()
+            t["action"] = actions()
             _, state["td"] = env.step_and_maybe_reset(t)
 
         steps, elapsed, cpu = _timed_loop(one_step, *budget)
@@ -391,6 +471,9 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
                 jobs.append((bench_single_raytestbatch, "pybullet", motion, "4", beams, 32))
             for beams in (10, 360):
                 jobs.append((bench_sim_threads, "pybullet", motion, "4", beams, 32))
+        for beams in (10, 360):  # what TorchRL's step machinery, then it plus the scan, leave of the N = 32 targets
+            jobs.append((bench_torchrl_floor, "pybullet", "kinematic", "4", beams, 32))
+            jobs.append((bench_torchrl_floor_scan, "pybullet", "kinematic", "4", beams, 32))
         jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))

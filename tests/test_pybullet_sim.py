@@ -7,6 +7,7 @@ import math
 import pybullet as p
 import pytest
 import torch
+from torchrl.envs.utils import check_env_specs
 
 from conftest import random_body_velocities
 from tb3nav.envs.pybullet_sim import MAX_RAYS_PER_CALL, PyBulletSimulator
@@ -338,3 +339,47 @@ def test_two_process_records_carry_their_ratio_to_plain_processes():
     assert "ratio_to_raw_processes" not in records[0]  # one process
     assert "ratio_to_raw_processes" not in records[2]  # the baseline itself
     assert "ratio_to_raw_processes" not in records[3]  # no dynamic plain-process run to compare with
+
+
+@pytest.mark.parametrize("motion", ["kinematic", "dynamic"])
+def test_scan_and_clearance_follow_every_pose_change(motion):
+    # scan() and clearance() share LIDAR origins cached per pose state: a set_poses() or an advance() must drop them
+    moved = pose([0.5, 0.2, 1.0], [-0.4, 0.3, -2.0])
+    sim, fresh = make("4", 2, beams=10, motion=motion), make("4", 2, beams=10, motion=motion)
+    try:
+        sim.scan(), sim.clearance()
+        sim.set_poses(torch.arange(2), moved)
+        fresh.set_poses(torch.arange(2), moved)
+        assert torch.equal(sim.scan(), fresh.scan())
+        assert torch.equal(sim.clearance(), fresh.clearance())
+        for s in (sim, fresh):
+            s.advance(torch.full((2,), 0.2, dtype=torch.float64), torch.full((2,), 1.0, dtype=torch.float64), 0.15)
+        assert not torch.allclose(sim.poses(), moved)
+        assert torch.equal(sim.scan(), fresh.scan()) and torch.equal(sim.clearance(), fresh.clearance())
+    finally:
+        sim.close(), fresh.close()
+
+
+def test_torchrl_floor_replays_the_real_envs_outputs_and_episode_ends():
+    from tb3nav.envs.nav_env import TurtleBot3NavEnv
+    from tb3nav.recipes import bench_env
+
+    env = TurtleBot3NavEnv(stage="4", num_robots=4, beams=10, seed=0, max_steps=15)
+    try:
+        replay = bench_env._ReplayEnv(env, steps=40, scan=True)
+        dones = torch.stack([out["done"] for out in replay._step_outputs])
+        assert dones.any(dim=0).all(), "every robot ends an episode (a timeout at the latest) within 40 steps"
+        td = replay.reset()
+        for expected in replay._step_outputs:
+            td["action"] = replay.action_spec.rand()
+            stepped, td = replay.step_and_maybe_reset(td)
+            assert (stepped["next"] == expected).all()
+        check_env_specs(replay)
+    finally:
+        env.close()
+    jobs = bench_env.grid(quick=False, backends=["pybullet"])
+    floors = {(j[0].__name__, j[4], j[5]) for j in jobs if j[0].__name__.startswith("bench_torchrl_floor")}
+    assert floors == {(name, b, 32) for name in ("bench_torchrl_floor", "bench_torchrl_floor_scan") for b in (10, 360)}
+    rec = bench_env.bench_torchrl_floor_scan("pybullet", "kinematic", "1", 10, 2, (0.02, 2, 0.5),
+                                             {"ray_threads": 0, "repeats": 1})
+    assert rec["mode"] == "torchrl_floor_scan" and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0

@@ -30,7 +30,8 @@ import hashlib
 import importlib
 import importlib.util
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING as MISSING_DEFAULT
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Callable, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -290,13 +291,19 @@ def config_hash(resolved: dict) -> str:
 
 def schema_defaults(algo_name: str) -> dict:
     """The schema default of every ``env``, ``train``, ``logger`` and ``algo`` field of a run of ``algo_name`` (its
-    registered schema; no algo part if it has none), as a nested dict of plain values. A field added to a schema after
-    a checkpoint was written is absent from that checkpoint's config; its default is what the older code did, which is
-    how :func:`tb3nav.platform.checkpoint.check_compatible` lets such a run resume."""
+    registered schema; no algo part if it has none), and of the root's own fields (``seed``, ``runs_root``, ...), as a
+    nested dict of plain values. A field added to a schema after a checkpoint was written is absent from that
+    checkpoint's config; its default is what the older code did, which is how
+    :func:`tb3nav.platform.checkpoint.check_compatible` lets such a run resume. Interpolated defaults (``run_dir``)
+    are left out: their resolved value is not the schema's string, so such a field, if new, still blocks a resume."""
     from tb3nav.envs.nav_env import NavEnvConfig
 
     tree: dict[str, Any] = {"env": asdict(NavEnvConfig()), "train": asdict(TrainConfig()),
                             "logger": asdict(LoggerConfig())}
+    for spec in fields(RunConfig):
+        if spec.name not in tree and spec.default is not MISSING_DEFAULT and spec.default != MISSING \
+                and not (isinstance(spec.default, str) and "${" in spec.default):
+            tree[spec.name] = spec.default
     schema = ALGO_SCHEMAS.get(algo_name)
     if schema is not None:
         tree["algo"] = asdict(schema())

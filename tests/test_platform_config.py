@@ -144,3 +144,14 @@ def test_a_checkpoint_older_than_a_new_field_resumes_only_at_its_default():
     wider["env"]["beams"] = 360
     with pytest.raises(CheckpointError, match="env.beams"):
         check(wider, defaults=defaults)
+
+    # a field of the root itself (next to seed) is covered the same way
+    assert defaults["seed"] == 0 and defaults["runs_root"] == "runs" and "run_dir" not in defaults
+    rootless = copy.deepcopy(now)
+    del rootless["seed"]
+    state.update(config_hash=config_hash(rootless), config=rootless)
+    assert check(now, defaults=defaults) == ["seed"]
+    reseeded = copy.deepcopy(now)
+    reseeded["seed"] = 3
+    with pytest.raises(CheckpointError, match="seed"):
+        check(reseeded, defaults=defaults)

@@ -388,6 +388,9 @@ class PyBulletSimulator(NavSimulator):
         self._static_boxes = np.asarray(planar_boxes, dtype=np.float64).reshape(-1, 5)
         self._static_segments = _segments_of(self._static_boxes)
         self._static_segment_terms = _segment_terms(self._static_segments)
+        # clearance() tests insideness only nearer than this (a point inside a box is within min(hx, hy) of its edges)
+        half_sizes = self._static_boxes[:, 2:4]
+        self._inside_test_below = float(half_sizes.min(axis=1).max()) if len(half_sizes) else 0.0
         self._circles = np.asarray(circles, dtype=np.float64).reshape(-1, 3)
 
         mesh_shape = p.createCollisionShape(
@@ -498,12 +501,12 @@ class PyBulletSimulator(NavSimulator):
 
     def advance(self, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> None:
         linear, angular = self._checked_velocities(linear, angular, duration)
-        self._poses_changed()
         if self.motion == "kinematic":
             self._poses_np[:] = unicycle_step(self._poses_np, linear.numpy(), angular.numpy(), float(duration))
             self._body_synced[:] = False
-            return
-        self._advance_dynamic(linear.numpy(), angular.numpy(), float(duration))
+        else:
+            self._advance_dynamic(linear.numpy(), angular.numpy(), float(duration))
+        self._poses_changed()
 
     def _advance_dynamic(self, linear: np.ndarray, angular: np.ndarray, duration: float) -> None:
         cid, f = self._client, self.facts
@@ -528,7 +531,6 @@ class PyBulletSimulator(NavSimulator):
             out[i] = (x, y, math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz)))
         out[:, :2] -= self._offsets
         self._poses_np[:] = out
-        self._poses_changed()  # again: the origins must not be read between the step and this write
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
@@ -614,7 +616,7 @@ class PyBulletSimulator(NavSimulator):
         # A point inside a box is at most min(hx, hy) from its edges, so only such near points need the inside test.
         if len(self._static_segments):
             dist = np.minimum(dist, _distance_to_segments(px, py, self._static_segment_terms))
-            near = dist < self._static_boxes[:, 2:4].min(axis=1).max()
+            near = dist < self._inside_test_below
             if near.any():
                 inside[near] |= _inside_boxes(px[near], py[near], self._static_boxes)
         if len(self._circles):

@@ -22,6 +22,9 @@ after moving, and ``scan_ms`` is empty); kinematic 360 beams at N = 32 also over
 ``MultiSyncCollector`` with two env workers; :func:`tb3nav.envs.parallel.make_parallel_env`, a TorchRL ``ParallelEnv``
 of two batched envs of N/2 robots; one env whose simulator is split over two worker processes, ``env.sim_processes=2``,
 also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core needs a second process);
+kinematic at N = 32, beams 10 and 360, also the floor of TorchRL's step machinery (``mode`` ``torchrl_floor``: an env
+with the real env's specs replaying its recorded outputs, :class:`_ReplayEnv`) and that floor plus the real scan
+(``torchrl_floor_scan``: the fastest any env with this LIDAR could be);
 ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports): N up to 4096 on stages 4 and 6. Each measurement runs for a time
 budget (``--min-time``, at least ``--min-steps`` steps, at most ``--max-time``), so the full grid takes a few minutes
 and ``--quick`` well under one.
@@ -247,7 +250,8 @@ class _ReplayEnv(EnvBase):
     simulator's ``scan()`` on every step: what TorchRL's ``step_and_maybe_reset`` costs around a free env (``scan``
     off), and around an env whose only work is its LIDAR (``scan`` on), with the real env's keys, dtypes and episode
     ends, so with its rate of partial resets. No env built on this step machinery and this scan can beat the second
-    rate; the gap between it and the real env's rate is the env's own work (motion, clearance, goals, noise, outputs)."""
+    rate; the gap between it and the real env's rate is the env's own work (motion, clearance, goals, noise,
+    outputs)."""
 
     batch_locked = True
 

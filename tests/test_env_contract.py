@@ -413,3 +413,24 @@ def test_sharded_simulator_reports_worker_errors():
         assert sim.poses()[:, 0].tolist() == pytest.approx([load_stage("1").start_pose[0] + 0.03] * 2)
     finally:
         sim.close()
+
+
+@pytest.mark.parametrize("stage", known_stages())
+@pytest.mark.parametrize("backend", ["pybullet", "tensor"])
+def test_the_first_observation_of_every_episode_is_the_scan_at_the_start_pose(stage, backend):
+    # Resets reuse one scan of the start pose cast when the env is built (every episode starts there): it must be the
+    # scan a robot standing there reads, walls included, after a full reset and after a partial one.
+    env = make(backend, stage=stage, num_robots=2, beams=360, lidar_noise=False)
+    try:
+        td = env.reset()
+        fresh = env.sim.scan()  # the robots stand at the start pose now
+        assert (fresh < 3.5).sum() > 20, "the start pose sees walls"
+        torch.testing.assert_close(td["lidar"] * 3.5, fresh, rtol=0, atol=1e-5)
+        td["action"] = torch.tensor([[1.0, 0.3], [1.0, -0.3]])
+        _, td = env.step_and_maybe_reset(td)
+        partial = td.clone().set("_reset", torch.tensor([[True], [False]]))
+        out = env.reset(partial)
+        torch.testing.assert_close(out["lidar"][0] * 3.5, fresh[0], rtol=0, atol=1e-5)
+        assert not torch.allclose(out["lidar"][1] * 3.5, fresh[1], atol=1e-3)  # robot 1 has moved on
+    finally:
+        env.close()

@@ -23,8 +23,9 @@ after moving, and ``scan_ms`` is empty); kinematic 360 beams at N = 32 also over
 of two batched envs of N/2 robots; one env whose simulator is split over two worker processes, ``env.sim_processes=2``,
 also in dynamic mode; and two plain processes: PyBullet holds the GIL, so a second core needs a second process);
 kinematic at N = 32, beams 10 and 360, also the floor of TorchRL's step machinery (``mode`` ``torchrl_floor``: an env
-with the real env's specs replaying its recorded outputs, :class:`_ReplayEnv`) and that floor plus the real scan
-(``torchrl_floor_scan``: the fastest any env with this LIDAR could be);
+with the real env's specs replaying its recorded outputs, :class:`_ReplayEnv`), that floor plus the real scan
+(``torchrl_floor_scan``: the fastest any env with this LIDAR could be) and plus the simulator's whole step
+(``torchrl_floor_sim``: motion, scan and clearance; the fastest any env on this simulator could be);
 ``tensor`` (when ``tb3nav.envs.tensor_sim`` imports): N up to 4096 on stages 4 and 6. Each measurement runs for a time
 budget (``--min-time``, at least ``--min-steps`` steps, at most ``--max-time``), so the full grid takes a few minutes
 and ``--quick`` well under one.
@@ -245,31 +246,46 @@ def bench_single(backend, motion, stage, beams, robots, budget, common, ray_api:
                     "build_s": round(build_s, 2)}, windows)
 
 
+#: What :class:`_ReplayEnv` computes besides replaying outputs: nothing, the real scan, or the simulator's whole step.
+FLOOR_WORK = ("none", "scan", "simulator")
+_FLOOR_MODES = {"none": "torchrl_floor", "scan": "torchrl_floor_scan", "simulator": "torchrl_floor_sim"}
+
+
 class _ReplayEnv(EnvBase):
-    """An env with a real env's specs that replays that env's recorded step and reset outputs, optionally calling its
-    simulator's ``scan()`` on every step: what TorchRL's ``step_and_maybe_reset`` costs around a free env (``scan``
-    off), and around an env whose only work is its LIDAR (``scan`` on), with the real env's keys, dtypes and episode
-    ends, so with its rate of partial resets. No env built on this step machinery and this scan can beat the second
-    rate; the gap between it and the real env's rate is the env's own work (motion, clearance, goals, noise,
-    outputs)."""
+    """An env with a real env's specs that replays that env's recorded step and reset outputs, and on every step does
+    ``work`` (:data:`FLOOR_WORK`) with the real env's simulator: ``none``, what TorchRL's ``step_and_maybe_reset``
+    costs around a free env; ``scan``, around an env whose only work is its LIDAR; ``simulator``, around an env whose
+    only work is its simulator's step: the recorded action's motion, the scan and the clearance (the robots follow the
+    recorded trajectories: same actions, reset to the start pose where the recording reset them). Keys, dtypes and
+    episode ends are the real env's, so is the rate of partial resets. No env built on this step machinery and this
+    simulator can beat the ``simulator`` rate; the gap between it and the real env's rate is the env's own math (goal
+    geometry, noise, outcomes, output tensors)."""
 
     batch_locked = True
 
-    def __init__(self, env: TurtleBot3NavEnv, steps: int, scan: bool):
+    def __init__(self, env: TurtleBot3NavEnv, steps: int, work: str):
+        if work not in FLOOR_WORK:
+            raise ValueError(f"work: expected one of {FLOOR_WORK}, got {work!r}")
         super().__init__(device=env.device, batch_size=env.batch_size)
         self.observation_spec = env.observation_spec.clone()
         self.action_spec = env.action_spec.clone()
         self.reward_spec = env.reward_spec.clone()
         self.full_done_spec = env.full_done_spec.clone()
-        self._sim = env.sim if scan else None
+        self._work = work
+        self._sim = env.sim
+        self._start_pose = env._start_pose
+        self._period = env.task.control_period
         actions, td = _random_actions(env), env.reset()
         self._reset_output = td.clone()
-        self._step_outputs = []
+        self._step_outputs, self._velocities = [], []
         for _ in range(steps):
             td["action"] = actions()
+            self._velocities.append(td["action"].to(torch.float64) * env._velocity_scale)
             stepped, td = env.step_and_maybe_reset(td)
             self._step_outputs.append(stepped["next"].clone())
         self._next = 0
+        if work == "simulator":  # back to where the recording started
+            self._sim.set_poses(torch.arange(env.batch_size[0]), self._start_pose.expand(env.batch_size[0], 3).clone())
 
     def _set_seed(self, seed):
         pass
@@ -277,41 +293,57 @@ class _ReplayEnv(EnvBase):
     # Fresh copies: TorchRL may write into what a step returns (a partial reset merges into it), and a real env
     # allocates its outputs on every step too.
     def _reset(self, tensordict=None, **kwargs):
+        if self._work == "simulator":
+            mask = None if tensordict is None else tensordict.get("_reset", None)
+            ids = torch.arange(self.batch_size[0]) if mask is None else mask.reshape(-1).nonzero().flatten()
+            if ids.numel():
+                self._sim.set_poses(ids, self._start_pose.expand(ids.numel(), 3).clone())
         return self._reset_output.clone()
 
     def _step(self, tensordict):
-        if self._sim is not None:
+        if self._work == "simulator":
+            velocity = self._velocities[self._next]
+            self._sim.advance(velocity[:, 0], velocity[:, 1], self._period)
+            self._sim.scan()
+            self._sim.clearance()
+        elif self._work == "scan":
             self._sim.scan()
         out = self._step_outputs[self._next]
         self._next = (self._next + 1) % len(self._step_outputs)
         return out.clone()
 
 
-def bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, scan: bool = False) -> dict:
-    """``step_and_maybe_reset`` of :class:`_ReplayEnv` (``mode``: ``torchrl_floor``, or ``torchrl_floor_scan`` with
-    the real scan on every step), in the same run as the real env's record; ``scan_ms`` there is the real scan's."""
+def bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, work: str = "none") -> dict:
+    """``step_and_maybe_reset`` of :class:`_ReplayEnv` doing ``work`` (``mode``: ``torchrl_floor``,
+    ``torchrl_floor_scan`` or ``torchrl_floor_sim``), in the same run as the real env's record; ``scan_ms`` there is
+    the real scan's."""
     cfg = NavEnvConfig(stage=stage, num_robots=robots, beams=beams, backend=backend, motion=motion,
                        ray_threads=common["ray_threads"])
     env = TurtleBot3NavEnv(cfg, seed=0)
     try:
-        replay = _ReplayEnv(env, steps=400, scan=scan)
+        replay = _ReplayEnv(env, steps=400, work=work)
         rate, steps, cpu_rate, windows = _env_rate(replay, *budget, repeats=common.get("repeats", REPEATS))
         sim_ms = {k: None for k in ("scan_ms", "motion_ms", "clearance_ms", "scan_cpu_ms", "motion_cpu_ms",
                                     "clearance_cpu_ms")}
-        if scan:
+        if work != "none":
             n, t, cpu = _timed_loop(env.sim.scan, budget[0] / 2, max(budget[1] // 2, 2), budget[2] / 2)
             sim_ms.update(scan_ms=1e3 * t / n, scan_cpu_ms=1e3 * cpu / n)
         used = env.sim.ray_api
     finally:
         env.close()
     return _record(backend, motion, stage, beams, robots, 1, rate, steps, cpu_rate, sim_ms,
-                   {**common, "mode": "torchrl_floor_scan" if scan else "torchrl_floor", "ray_api": used,
-                    "sim_threads": 1, "scan_kernel": None}, windows)
+                   {**common, "mode": _FLOOR_MODES[work], "ray_api": used, "sim_threads": 1, "scan_kernel": None},
+                   windows)
 
 
 def bench_torchrl_floor_scan(backend, motion, stage, beams, robots, budget, common) -> dict:
     """:func:`bench_torchrl_floor` with the real env's scan on every step."""
-    return bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, scan=True)
+    return bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, work="scan")
+
+
+def bench_torchrl_floor_sim(backend, motion, stage, beams, robots, budget, common) -> dict:
+    """:func:`bench_torchrl_floor` with the real simulator's step (motion, scan, clearance) on every step."""
+    return bench_torchrl_floor(backend, motion, stage, beams, robots, budget, common, work="simulator")
 
 
 def bench_fused_scan(backend, motion, stage, beams, robots, budget, common) -> dict:
@@ -475,9 +507,10 @@ def grid(quick: bool, backends: list[str]) -> list[tuple]:
                 jobs.append((bench_single_raytestbatch, "pybullet", motion, "4", beams, 32))
             for beams in (10, 360):
                 jobs.append((bench_sim_threads, "pybullet", motion, "4", beams, 32))
-        for beams in (10, 360):  # what TorchRL's step machinery, then it plus the scan, leave of the N = 32 targets
+        for beams in (10, 360):  # what TorchRL's step machinery, plus the scan, plus the simulator leave of the targets
             jobs.append((bench_torchrl_floor, "pybullet", "kinematic", "4", beams, 32))
             jobs.append((bench_torchrl_floor_scan, "pybullet", "kinematic", "4", beams, 32))
+            jobs.append((bench_torchrl_floor_sim, "pybullet", "kinematic", "4", beams, 32))
         jobs.append((bench_two_processes, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "kinematic", "4", 360, 32))
         jobs.append((bench_sharded_sim, "pybullet", "dynamic", "4", 360, 32))

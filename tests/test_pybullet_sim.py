@@ -360,26 +360,44 @@ def test_scan_and_clearance_follow_every_pose_change(motion):
         sim.close(), fresh.close()
 
 
-def test_torchrl_floor_replays_the_real_envs_outputs_and_episode_ends():
+@pytest.mark.parametrize("work", ["scan", "simulator"])
+def test_torchrl_floor_replays_the_real_envs_outputs_and_episode_ends(work):
     from tb3nav.envs.nav_env import TurtleBot3NavEnv
     from tb3nav.recipes import bench_env
 
     env = TurtleBot3NavEnv(stage="4", num_robots=4, beams=10, seed=0, max_steps=15)
     try:
-        replay = bench_env._ReplayEnv(env, steps=40, scan=True)
+        recorded_poses = []
+        advance = env.sim.advance
+
+        def recording_advance(*args):
+            advance(*args)
+            recorded_poses.append(env.sim.poses())
+
+        env.sim.advance = recording_advance
+        replay = bench_env._ReplayEnv(env, steps=40, work=work)
+        env.sim.advance = advance
         dones = torch.stack([out["done"] for out in replay._step_outputs])
         assert dones.any(dim=0).all(), "every robot ends an episode (a timeout at the latest) within 40 steps"
         td = replay.reset()
-        for expected in replay._step_outputs:
+        for expected, pose in zip(replay._step_outputs, recorded_poses):
             td["action"] = replay.action_spec.rand()
             stepped, td = replay.step_and_maybe_reset(td)
             assert (stepped["next"] == expected).all()
+            if work == "simulator":  # the replay drives the recorded trajectories; an episode's end resets to the start
+                ended = stepped["next", "done"].reshape(-1)
+                expected_pose = torch.where(ended[:, None], env._start_pose.expand(4, 3), pose)
+                assert torch.equal(env.sim.poses(), expected_pose)
         check_env_specs(replay)
     finally:
         env.close()
+    with pytest.raises(ValueError, match="work: expected one of"):
+        bench_env._ReplayEnv(env, steps=1, work="physics")
     jobs = bench_env.grid(quick=False, backends=["pybullet"])
     floors = {(j[0].__name__, j[4], j[5]) for j in jobs if j[0].__name__.startswith("bench_torchrl_floor")}
-    assert floors == {(name, b, 32) for name in ("bench_torchrl_floor", "bench_torchrl_floor_scan") for b in (10, 360)}
-    rec = bench_env.bench_torchrl_floor_scan("pybullet", "kinematic", "1", 10, 2, (0.02, 2, 0.5),
-                                             {"ray_threads": 0, "repeats": 1})
-    assert rec["mode"] == "torchrl_floor_scan" and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0
+    names = ("bench_torchrl_floor", "bench_torchrl_floor_scan", "bench_torchrl_floor_sim")
+    assert floors == {(name, b, 32) for name in names for b in (10, 360)}
+    bench = bench_env.bench_torchrl_floor_scan if work == "scan" else bench_env.bench_torchrl_floor_sim
+    rec = bench("pybullet", "kinematic", "1", 10, 2, (0.02, 2, 0.5), {"ray_threads": 0, "repeats": 1})
+    mode = {"scan": "torchrl_floor_scan", "simulator": "torchrl_floor_sim"}[work]
+    assert rec["mode"] == mode and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -24,6 +25,21 @@ def test_stdlib_platform_and_torch_import_from_repo_root():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert str(ROOT / "platform") not in out.stdout  # the stdlib module, not our folder
+
+
+@pytest.mark.parametrize("preset", [None, "ACTIVE"])
+def test_recipes_make_idle_openmp_threads_sleep_before_torch_loads(preset):
+    # libgomp reads OMP_WAIT_POLICY once, when torch loads it: the recipes package must set it before anything imports
+    # torch, and must leave a value the caller chose alone (see recipes/__init__.py for the measured why).
+    code = ("import os, sys; import tb3nav.recipes; "
+            "assert 'torch' not in sys.modules, 'torch was imported before tb3nav.recipes set OMP_WAIT_POLICY'; "
+            "import tb3nav.recipes.train; print(os.environ['OMP_WAIT_POLICY'])")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if preset is not None:
+        env["OMP_WAIT_POLICY"] = preset
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == (preset or "PASSIVE")
 
 
 def test_code_imports_only_through_tb3nav():

@@ -570,6 +570,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "ray_threads": args.ray_threads,
         "threads": args.ray_threads,
         "torch_threads": torch.get_num_threads(),
+        # libgomp's policy as torch loaded it (the recipes set PASSIVE since 2026-12-18: recipes/__init__.py)
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "cpu_count": os.cpu_count(),
         "quick": args.quick,
         "code_commit": _code_commit(),

@@ -96,7 +96,9 @@ def main(argv: list[str] | None = None) -> None:
                                num_robots=args.num_robots, preset=args.preset)
             print(json.dumps(record))
             records.append(record)
+    # omp_wait_policy: libgomp's policy as torch loaded it (the recipes set PASSIVE since 2026-12-18: recipes/__init__.py)
     meta = {"torch": torch.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
             "timestamp": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -27,6 +27,7 @@ def test_bench_learner_writes_records(tmp_path):
     assert [r["algo"] for r in records] == ["td3", "dreamerv3"]
     for r in records:
         assert r["updates"] >= 1 and r["updates_per_s"] > 0 and r["transitions_per_update"] > 0
+        assert r["omp_wait_policy"] == "PASSIVE"  # set by tb3nav.recipes before torch loaded (not in _run's env)
     td3, dreamer = records
     assert td3["transitions_per_update"] == td3["batch_size"]  # single transitions
     assert dreamer["transitions_per_update"] == dreamer["batch_size"] * dreamer["seq_len"]  # sequences

@@ -285,7 +285,10 @@ class _ReplayEnv(EnvBase):
             self._step_outputs.append(stepped["next"].clone())
         self._next = 0
         if work == "simulator":  # back to where the recording started
-            self._sim.set_poses(torch.arange(env.batch_size[0]), self._start_pose.expand(env.batch_size[0], 3).clone())
+            self._to_start_pose(torch.arange(env.batch_size[0]))
+
+    def _to_start_pose(self, ids: torch.Tensor) -> None:
+        self._sim.set_poses(ids, self._start_pose.expand(ids.numel(), 3).clone())
 
     def _set_seed(self, seed):
         pass
@@ -297,7 +300,7 @@ class _ReplayEnv(EnvBase):
             mask = None if tensordict is None else tensordict.get("_reset", None)
             ids = torch.arange(self.batch_size[0]) if mask is None else mask.reshape(-1).nonzero().flatten()
             if ids.numel():
-                self._sim.set_poses(ids, self._start_pose.expand(ids.numel(), 3).clone())
+                self._to_start_pose(ids)
         return self._reset_output.clone()
 
     def _step(self, tensordict):

@@ -173,4 +173,4 @@ def unicycle_step(poses, linear, angular, duration: float):
     x1 = x + xp.where(small, dx_line, dx_arc)
     y1 = y + xp.where(small, dy_line, dy_arc)
     th1 = xp.arctan2(xp.sin(th1), xp.cos(th1))
-    return xp.stack([x1, y1, th1], -1)
+    return xp.concatenate([x1[:, None], y1[:, None], th1[:, None]], -1)  # numpy's stack: 5.6 against 2.6 µs here

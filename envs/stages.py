@@ -282,21 +282,25 @@ def task_facts() -> TaskFacts:
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _goal_table(rule: GoalRule, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``rule``'s points ``[P, 2]`` (``list``) or (xmin, ymin, x span, y span) per box ``[R, 4]``, built once: making a
+    tensor from the 45 points of stage 4 costs ~25 µs, more than the rest of a draw (measured)."""
+    if rule.kind == "list":
+        return torch.tensor(rule.points, dtype=dtype, device=device)
+    return torch.tensor([(x0, y0, x1 - x0, y1 - y0) for x0, x1, y0, y1 in rule.boxes], dtype=dtype, device=device)
+
+
 def sample_goals(stage: Stage, count: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
     """Draw ``count`` goals ``[count, 2]`` by the stage's rule, from ``generator`` only (seeded, reproducible)."""
     rule = stage.goals
     device = generator.device
+    table = _goal_table(rule, dtype, device)
     if rule.kind == "list":
-        points = torch.tensor(rule.points, dtype=dtype, device=device)
-        idx = torch.randint(len(rule.points), (count,), generator=generator, device=device)
-        return points[idx]
-    boxes = torch.tensor(rule.boxes, dtype=dtype, device=device)  # [R, 4]
+        return table[torch.randint(len(rule.points), (count,), generator=generator, device=device)]
     if len(rule.boxes) == 1:
-        which = torch.zeros(count, dtype=torch.long, device=device)
+        boxes = table.expand(count, 4)
     else:
-        which = torch.randint(len(rule.boxes), (count,), generator=generator, device=device)
-    b = boxes[which]
+        boxes = table[torch.randint(len(rule.boxes), (count,), generator=generator, device=device)]
     u = torch.rand((count, 2), generator=generator, dtype=dtype, device=device)
-    x = b[:, 0] + u[:, 0] * (b[:, 1] - b[:, 0])
-    y = b[:, 2] + u[:, 1] * (b[:, 3] - b[:, 2])
-    return torch.stack([x, y], dim=-1)
+    return torch.addcmul(boxes[:, :2], u, boxes[:, 2:])

@@ -191,7 +191,7 @@ class _ArrayOps:
 
     #: torch splits an elementwise op over its threads from this many elements on (``at::internal::GRAIN_SIZE``);
     #: below it torch runs on one thread as numpy does, and numpy's lower call cost wins. Above it, torch's threads
-    #: win: the tensor backend at N = 4096 x 360 beams stepped at 0.66x with numpy (measured).
+    #: win: the tensor backend at N = 4096 x 360 beams stepped at 0.66-0.68x with numpy (measured).
     TORCH_GRAIN_SIZE = 32768
 
     @classmethod
@@ -218,7 +218,8 @@ class _ArrayOps:
         return array.to(dtype)
 
     def clip(self, array, low, high):
-        """``min(max(array, low), high)``, bounds scalars or arrays: np.clip's Python wrapper costs ~5 µs a call here."""
+        """``min(max(array, low), high)``, bounds scalars or arrays (np.clip's Python wrapper costs ~5 µs a call
+        here)."""
         if self.numpy:
             return np.minimum(np.maximum(array, low), high)
         return array.clamp(low, high)
@@ -400,13 +401,15 @@ class TurtleBot3NavEnv(EnvBase):
     def _bind_arrays(self, ops: _ArrayOps) -> None:
         """Run the env's math through ``ops``: the state's views and the constant tables in its module."""
         self._ops = ops
-        n, dev = self.config.num_robots, self.device
+        n = self.config.num_robots
         self._goals_a, self._steps_a = ops.view(self._goals), ops.view(self._steps)
         self._prev_action_a, self._ranges_a = ops.view(self._prev_action), ops.view(self._ranges)
         self._velocity_scale_a = ops.view(self._velocity_scale)
-        self._action_low, self._action_high = ops.constant([0.0, -1.0], torch.float32), ops.constant([1.0, 1.0], torch.float32)
+        # the action box and the goal's normalised box are the same: [0, 1] x [-1, 1]
+        low, high = ops.constant([0.0, -1.0], torch.float32), ops.constant([1.0, 1.0], torch.float32)
+        self._action_low, self._action_high = low, high
+        self._goal_low, self._goal_high = low, high
         self._goal_scale = ops.constant([1.0 / self.stage.diagonal, 1.0 / math.pi], torch.float32)
-        self._goal_low, self._goal_high = ops.constant([0.0, -1.0], torch.float32), ops.constant([1.0, 1.0], torch.float32)
         # Rows: outcome 0 running, 1 success, 2 collision, 3 timeout (see _step); columns: OUTCOME_COLUMNS.
         timeout_ends = "terminated" if self.config.timeout == "terminate" else "truncated"
         self._outcome_flags = ops.constant(
@@ -423,7 +426,7 @@ class TurtleBot3NavEnv(EnvBase):
         )
         # [N, ...] copies of the start pose and its scan: a reset of k robots reads their first k rows
         self._start_poses_a = ops.view(self._start_pose.expand(n, 3).clone())
-        self._start_ranges_a = ops.view(self._start_ranges.expand(n, -1).clone().to(dev))
+        self._start_ranges_a = ops.view(self._start_ranges.expand(n, -1).clone())
 
     def _observe_lidar(self, clean):
         """Noisy observed ranges from noise-free ones: Gaussian noise on hits only (a miss reads range_max, as the

@@ -78,8 +78,15 @@ def test_two_seeded_runs_give_identical_metrics(tmp_path, linear_cfg):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_run_dir_holds_config_metrics_checkpoints_and_eval(tmp_path, linear_cfg):
-    state = _run(tmp_path, linear_cfg, "train.total_env_steps=512", "train.eval_gif=true", "train.eval_gif_frames=4")
+def test_run_dir_holds_config_metrics_checkpoints_and_eval(tmp_path, linear_cfg, caplog):
+    with caplog.at_level("INFO", logger="tb3nav.platform.loop"):
+        state = _run(tmp_path, linear_cfg, "train.total_env_steps=512", "train.eval_gif=true",
+                     "train.eval_gif_frames=4")
+    # every evaluation is logged (stdout and train.log), the final one with where its eval.json lies
+    logged = [r.getMessage() for r in caplog.records if "evaluation at env step" in r.getMessage()]
+    assert [m.split(" at ")[0] for m in logged] == ["evaluation", "final evaluation"]
+    assert "env step 512" in logged[-1] and "4 episodes, success" in logged[-1]
+    assert logged[-1].endswith(str(tmp_path / "eval.json"))
     assert len(list((tmp_path / "eval").glob("*.gif"))) == 2
     for name in ("config.yaml", "metrics.jsonl", "metrics.csv", "last.pt", "best.pt", "eval.json", "eval.csv"):
         assert (tmp_path / name).is_file(), name

@@ -368,8 +368,8 @@ def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: Metr
     # train.log (Hydra's job logging)
     steps_to_goal = summary["mean_steps_success"]
     log.info("%s at env step %d (%d updates, %.0f s): %d episodes, success %.0f %%, collision %.0f %%, "
-             "timeout %.0f %%, mean steps to the goal %s; %s", "final evaluation" if final else "evaluation", state.env_steps,
-             state.updates, state.elapsed_s, summary["episodes"], 100 * summary["success_rate"],
+             "timeout %.0f %%, mean steps to the goal %s; %s", "final evaluation" if final else "evaluation",
+             state.env_steps, state.updates, state.elapsed_s, summary["episodes"], 100 * summary["success_rate"],
              100 * summary["collision_rate"], 100 * summary["timeout_rate"],
              "-" if steps_to_goal is None else f"{steps_to_goal:.2f}",
              run.run_dir / "eval.json" if final else stem.with_suffix(".json"))

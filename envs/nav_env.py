@@ -482,8 +482,8 @@ class TurtleBot3NavEnv(EnvBase):
         if tuple(action.shape) != (n, 2):
             raise ValueError(f"action: expected shape ({n}, 2) = (num_robots, [linear, angular]), got {tuple(action.shape)}")
         # Detached: a policy run outside no_grad must not drag autograd into the simulator.
-        action = action.detach().to(device=self.device, dtype=torch.float32)
-        values = self._ops.view(action)
+        action = action.detach().to(dtype=torch.float32)
+        values = self._ops.view(action)  # on the env's device
         # One reduction on the hot path: the sum is finite iff every entry is, barring an overflow of huge finite
         # values, which the exact per-robot check below then clears.
         if not math.isfinite(float(values.sum())):

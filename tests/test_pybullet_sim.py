@@ -399,5 +399,4 @@ def test_torchrl_floor_replays_the_real_envs_outputs_and_episode_ends(work):
     assert floors == {(name, b, 32) for name in names for b in (10, 360)}
     bench = bench_env.bench_torchrl_floor_scan if work == "scan" else bench_env.bench_torchrl_floor_sim
     rec = bench("pybullet", "kinematic", "1", 10, 2, (0.02, 2, 0.5), {"ray_threads": 0, "repeats": 1})
-    mode = {"scan": "torchrl_floor_scan", "simulator": "torchrl_floor_sim"}[work]
-    assert rec["mode"] == mode and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0
+    assert rec["mode"] == bench_env._FLOOR_MODES[work] and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0

@@ -34,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from tb3nav.envs.observation import NORMALIZATIONS, ObservationPipeline, goal_polar
 from tb3nav.envs.simulator import NavSimulator, beam_angles
 from tb3nav.envs.stages import Stage, known_stages, load_stage, robot_facts, sample_goals, task_facts
 from tb3nav.envs.tensor_sim import SCAN_KERNELS, TensorSimulator
@@ -52,7 +53,7 @@ _CHOICES: dict[str, tuple] = {
     "beam_layout": ("uniform", "paper"),
     "backend": ("pybullet", "tensor"),
     "motion": ("kinematic", "dynamic"),
-    "normalization": ("scaled", "tanh"),
+    "normalization": NORMALIZATIONS,
     "collision_check": ("clearance", "paper"),
     "timeout": ("truncate", "terminate"),
     "ray_api": ("auto", "c", "python"),
@@ -174,69 +175,6 @@ class NavEnvConfig:
         return self
 
 
-class _ArrayOps:
-    """The env's own math (goals, noise, outcomes, normalisation) runs on numpy views of its tensors when it lives on
-    the CPU with small arrays, and on the tensors themselves otherwise. On the ``[N]`` and ``[N, 2]`` arrays of a
-    step, one numpy call costs 0.3-2 µs against 2-13 µs for torch's dispatch (measured on 2 cores: an add 0.67 against
-    2.27 µs, a column slice 0.28 against 3.21, an index by ids 2.9 against 12.7), which made the math a third of a
-    10-beam PyBullet step at N = 32. The math is written once, as calls that both modules spell alike (``xp.hypot``,
-    ``xp.arctan2``, ``xp.where``, ...); this class holds the few that differ. Views share memory, so nothing is copied
-    either way.
-    """
-
-    def __init__(self, xp, device: torch.device):
-        self.xp = xp
-        self.device = torch.device(device)
-        self.numpy = xp is np
-
-    #: torch splits an elementwise op over its threads from this many elements on (``at::internal::GRAIN_SIZE``);
-    #: below it torch runs on one thread as numpy does, and numpy's lower call cost wins. Above it, torch's threads
-    #: win: the tensor backend at N = 4096 x 360 beams stepped at 0.66-0.68x with numpy (measured).
-    TORCH_GRAIN_SIZE = 32768
-
-    @classmethod
-    def for_env(cls, device: torch.device, num_robots: int, beams: int) -> "_ArrayOps":
-        """numpy for a CPU env whose ``[N, beams]`` arrays torch would not split over threads, torch otherwise."""
-        small = num_robots * beams < cls.TORCH_GRAIN_SIZE
-        return cls(np if torch.device(device).type == "cpu" and small else torch, device)
-
-    def view(self, tensor: torch.Tensor):
-        """The tensor as this module's array, without a copy (a tensor on another device is moved first)."""
-        tensor = tensor.to(self.device)
-        return tensor.numpy() if self.numpy else tensor
-
-    def tensor(self, array) -> torch.Tensor:
-        return torch.from_numpy(array) if self.numpy else array
-
-    def constant(self, values, dtype: torch.dtype):
-        return self.view(torch.tensor(values, dtype=dtype, device=self.device))
-
-    def cast(self, array, dtype: torch.dtype):
-        """``array`` as ``dtype`` (the array itself when it already is)."""
-        if self.numpy:
-            return array.astype(_NUMPY_DTYPES[dtype], copy=False)
-        return array.to(dtype)
-
-    def clip(self, array, low, high):
-        """``min(max(array, low), high)``, bounds scalars or arrays (np.clip's Python wrapper costs ~5 µs a call
-        here)."""
-        if self.numpy:
-            return np.minimum(np.maximum(array, low), high)
-        return array.clamp(low, high)
-
-    def zeros(self, shape: tuple[int, ...], dtype: torch.dtype):
-        if self.numpy:
-            return np.zeros(shape, dtype=_NUMPY_DTYPES[dtype])
-        return torch.zeros(shape, dtype=dtype, device=self.device)
-
-    def nonzero(self, mask):
-        """``[k]`` indices of the true entries of a 1-D mask."""
-        return np.flatnonzero(mask) if self.numpy else mask.nonzero().flatten()
-
-
-_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64, torch.bool: np.bool_, torch.long: np.int64}
-
-
 def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> NavSimulator:
     """Build the backend ``config.backend`` for ``stage`` casting ``angles``."""
     if config.backend == "pybullet":
@@ -319,29 +257,44 @@ class TurtleBot3NavEnv(EnvBase):
         self._rng = torch.Generator(device=self.device)
         self._make_specs()
 
-        dev = self.device
-        # The env's state, as torch tensors (the public accessors read them) ...
-        self._goals = torch.zeros(n, 2, dtype=torch.float64, device=dev)
-        self._steps = torch.zeros(n, dtype=torch.long, device=dev)
-        self._prev_action = torch.zeros(n, 2, dtype=torch.float32, device=dev)
-        self._ranges = torch.zeros(n, cfg.beams, dtype=torch.float32, device=dev)
-        self._started = False  # the first reset covers every robot, whatever its mask
-        self._next_wall_time = 0.0
-        self._velocity_scale = torch.tensor(
-            [cfg.max_linear_velocity, cfg.max_angular_velocity], dtype=torch.float64, device=dev
-        )
-        # Every episode starts at the stage's start pose in a restored world, so the noise-free scan there is the
-        # same for every robot and every episode: cast it once instead of re-scanning on each partial reset.
-        all_ids = torch.arange(n, device=dev)
-        self._start_pose = torch.tensor(self.stage.start_pose, dtype=torch.float64, device=dev)
-        self.sim.set_poses(all_ids, self._start_pose.expand(n, 3).clone())
-        self._start_ranges = self.sim.scan()[0].to(device=dev, dtype=torch.float32)
-        # ... and the math runs on them through numpy views on the CPU for small batches, through torch otherwise
-        # (see _ArrayOps).
-        self._bind_arrays(_ArrayOps.for_env(dev, n, cfg.beams))
+        self.observation = ObservationPipeline.for_stage(self.stage, cfg.normalization).to(self.device)
+        self._init_state()
+        self._init_tables()
         if seed is None:
             seed = int(torch.randint(0, 2**62, (1,)).item())
         self.set_seed(seed)
+
+    def _init_state(self) -> None:
+        """The env's state beside the simulator's: goals, step counters, the last action and observed ranges."""
+        n, dev = self.config.num_robots, self.device
+        self._goals = torch.zeros(n, 2, dtype=torch.float64, device=dev)
+        self._steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self._prev_action = torch.zeros(n, 2, dtype=torch.float32, device=dev)
+        self._ranges = torch.zeros(n, self.config.beams, dtype=torch.float32, device=dev)
+        self._started = False  # the first reset covers every robot, whatever its mask
+        self._next_wall_time = 0.0
+        # Every episode starts at the stage's start pose in a restored world, so the noise-free scan there is the
+        # same for every robot and every episode: cast it once instead of re-scanning on each partial reset.
+        self._start_pose = torch.tensor(self.stage.start_pose, dtype=torch.float64, device=dev)
+        self.sim.set_poses(torch.arange(n, device=dev), self._start_pose.expand(n, 3).clone())
+        self._start_ranges = self.sim.scan()[0].to(device=dev, dtype=torch.float32)
+
+    def _init_tables(self) -> None:
+        """Constant tensors of a step: velocity scale, action box, and the outcome tables (see :meth:`_step`)."""
+        cfg, task, dev = self.config, self.task, self.device
+        self._velocity_scale = torch.tensor(
+            [cfg.max_linear_velocity, cfg.max_angular_velocity], dtype=torch.float64, device=dev
+        )
+        self._action_low = torch.tensor([0.0, -1.0], device=dev)
+        self._action_high = torch.tensor([1.0, 1.0], device=dev)
+        # Rows: outcome 0 running, 1 success, 2 collision, 3 timeout; columns: OUTCOME_COLUMNS.
+        timeout_ends = "terminated" if cfg.timeout == "terminate" else "truncated"
+        ends = ((), ("success", "terminated", "done"), ("collision", "terminated", "done"),
+                ("timeout", timeout_ends, "done"))
+        self._outcome_flags = torch.tensor([[key in e for key in OUTCOME_COLUMNS] for e in ends], device=dev)
+        self._outcome_rewards = torch.tensor(
+            [[0.0], [task.reward_goal], [task.reward_collision], [task.reward_timeout]], device=dev
+        )
 
     # ----------------------------------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -398,83 +351,28 @@ class TurtleBot3NavEnv(EnvBase):
         self._rng.manual_seed(int(seed) if seed is not None else 0)
 
     # ----------------------------------------------------------------------------------------------- helpers
-    def _bind_arrays(self, ops: _ArrayOps) -> None:
-        """Run the env's math through ``ops``: the state's views and the constant tables in its module."""
-        self._ops = ops
-        n = self.config.num_robots
-        self._goals_a, self._steps_a = ops.view(self._goals), ops.view(self._steps)
-        self._prev_action_a, self._ranges_a = ops.view(self._prev_action), ops.view(self._ranges)
-        self._velocity_scale_a = ops.view(self._velocity_scale)
-        # the action box and the goal's normalised box are the same: [0, 1] x [-1, 1]
-        low, high = ops.constant([0.0, -1.0], torch.float32), ops.constant([1.0, 1.0], torch.float32)
-        self._action_low, self._action_high = low, high
-        self._goal_low, self._goal_high = low, high
-        self._goal_scale = ops.constant([1.0 / self.stage.diagonal, 1.0 / math.pi], torch.float32)
-        # Rows: outcome 0 running, 1 success, 2 collision, 3 timeout (see _step); columns: OUTCOME_COLUMNS.
-        timeout_ends = "terminated" if self.config.timeout == "terminate" else "truncated"
-        self._outcome_flags = ops.constant(
-            [[key in ends for key in OUTCOME_COLUMNS] for ends in (
-                (),
-                ("success", "terminated", "done"),
-                ("collision", "terminated", "done"),
-                ("timeout", timeout_ends, "done"),
-            )],
-            torch.bool,
-        )
-        self._outcome_rewards = ops.constant(
-            [[0.0], [self.task.reward_goal], [self.task.reward_collision], [self.task.reward_timeout]], torch.float32
-        )
-        # [N, ...] copies of the start pose and its scan: a reset of k robots reads their first k rows
-        self._start_poses_a = ops.view(self._start_pose.expand(n, 3).clone())
-        self._start_ranges_a = ops.view(self._start_ranges.expand(n, -1).clone())
-
-    def _observe_lidar(self, clean):
+    def _observe_lidar(self, clean: torch.Tensor) -> torch.Tensor:
         """Noisy observed ranges from noise-free ones: Gaussian noise on hits only (a miss reads range_max, as the
         study replaced Gazebo's inf by 3.5), then clipped to the sensor's range."""
-        cfg, r, ops = self.config, self.robot, self._ops
-        ranges = ops.cast(clean, torch.float32)
+        cfg = self.config
+        ranges = clean.to(device=self.device, dtype=torch.float32)
         if cfg.lidar_noise and cfg.lidar_noise_std > 0:
-            # torch's generator in both modules: the same seed gives the same noise on every device
-            noise = ops.view(torch.randn(tuple(ranges.shape), generator=self._rng, device=self.device))
-            noise = ops.xp.where(ranges >= r.lidar_range_max, 0.0, noise * cfg.lidar_noise_std)
-            ranges = ops.clip(ranges + noise, r.lidar_range_min, r.lidar_range_max)
-        return ranges
+            noise = torch.randn(tuple(ranges.shape), generator=self._rng, device=self.device)
+            ranges = ranges + torch.where(ranges >= self.robot.lidar_range_max, 0.0, noise * cfg.lidar_noise_std)
+        return self.observation.clip_ranges(ranges)
 
-    def _goal_polar(self, poses, goals):
-        """``[N, 2]`` (distance, bearing) of the goal from the robot's base_footprint, bearing wrapped to [−π, π);
-        float64."""
-        xp = self._ops.xp
-        dx, dy = goals[:, 0] - poses[:, 0], goals[:, 1] - poses[:, 1]
-        bearing = xp.remainder(xp.arctan2(dy, dx) - poses[:, 2] + math.pi, 2 * math.pi) - math.pi
-        # concatenate, not stack: numpy's stack is Python around it, 5.6 against 2.6 µs here (measured)
-        return xp.concatenate([xp.hypot(dx, dy)[:, None], bearing[:, None]], -1)
-
-    def _normalise(self, ranges, polar, prev):
-        ops = self._ops
-        polar = ops.cast(polar, torch.float32)
-        if self.config.normalization == "scaled":
-            lidar = ranges * (1.0 / self.robot.lidar_range_max)
-            goal = ops.clip(polar * self._goal_scale, self._goal_low, self._goal_high)
-            prev_obs = prev
-        else:  # the study's ``F.tanh(T.tensor(state))`` over raw ranges, distance, angle and the action
-            lidar, goal, prev_obs = ops.xp.tanh(ranges), ops.xp.tanh(polar), ops.xp.tanh(prev)
-        return lidar, goal, prev_obs
-
-    def _pack(self, lidar, goal, prev, flags, reward=None) -> TensorDict:
-        """The output tensordict; ``flags`` is ``[N, len(OUTCOME_COLUMNS)]`` bool, each column one ``[N, 1]`` entry
-        (separate keys, one allocation)."""
-        ops = self._ops
-        tensor = ops.tensor
-        # _new_unsafe: every entry is built here with the right batch size and device, so skip the checks.
-        entries = {"observation": tensor(ops.xp.concatenate([lidar, goal, prev], -1)), "lidar": tensor(lidar),
-                   "goal": tensor(goal), "prev_action": tensor(prev),
-                   **{key: tensor(flags[:, i : i + 1]) for i, key in enumerate(OUTCOME_COLUMNS)}}
+    def _pack(self, parts: tuple[torch.Tensor, ...], flags: torch.Tensor, reward: torch.Tensor | None = None):
+        """The output tensordict; ``parts`` are the normalised (lidar, goal, prev_action) and ``flags`` is
+        ``[N, len(OUTCOME_COLUMNS)]`` bool, each column one ``[N, 1]`` entry."""
+        lidar, goal, prev = parts
+        entries = {"observation": torch.cat(parts, -1), "lidar": lidar, "goal": goal, "prev_action": prev,
+                   **{key: flags[:, i : i + 1] for i, key in enumerate(OUTCOME_COLUMNS)}}
         if reward is not None:
-            entries["reward"] = tensor(reward)
-        return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
+            entries["reward"] = reward
+        return TensorDict(entries, batch_size=self.batch_size, device=self.device)
 
-    def _validated_action(self, action: torch.Tensor | None):
-        """The action clipped to its box, as a new float32 array of the math's module; ``ValueError`` for a missing,
+    def _validated_action(self, action: torch.Tensor | None) -> torch.Tensor:
+        """The action clipped to its box, as a new float32 tensor on the env's device; ``ValueError`` for a missing,
         wrong-shaped or non-finite one."""
         n = self.config.num_robots
         if action is None:
@@ -482,78 +380,78 @@ class TurtleBot3NavEnv(EnvBase):
         if tuple(action.shape) != (n, 2):
             raise ValueError(f"action: expected shape ({n}, 2) = (num_robots, [linear, angular]), got {tuple(action.shape)}")
         # Detached: a policy run outside no_grad must not drag autograd into the simulator.
-        action = action.detach().to(dtype=torch.float32)
-        values = self._ops.view(action)  # on the env's device
+        action = action.detach().to(device=self.device, dtype=torch.float32)
         # One reduction on the hot path: the sum is finite iff every entry is, barring an overflow of huge finite
         # values, which the exact per-robot check below then clears.
-        if not math.isfinite(float(values.sum())):
+        if not math.isfinite(float(action.sum())):
             finite = torch.isfinite(action).all(-1)
             if not bool(finite.all()):
                 bad = (~finite).nonzero().flatten().tolist()
                 raise ValueError(f"action: NaN or infinite values for robots {bad}; actions must be finite")
-        return self._ops.clip(values, self._action_low, self._action_high)  # a new array: the input is not touched
+        return torch.minimum(torch.maximum(action, self._action_low), self._action_high)  # a new tensor
 
     # ----------------------------------------------------------------------------------------------- EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        n, ops = self.config.num_robots, self._ops
+        n = self.config.num_robots
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(n)
+            mask = tensordict.get("_reset").reshape(n).to(self.device)
         if mask is None or not self._started:
-            ids = ops.view(torch.arange(n, device=self.device))
+            ids = torch.arange(n, device=self.device)
             self._started = True
         else:
-            ids = ops.nonzero(ops.view(mask))
-        k = len(ids)
+            ids = mask.nonzero().flatten()
+        k = ids.numel()
+        flags = torch.zeros(n, len(OUTCOME_COLUMNS), dtype=torch.bool, device=self.device)  # nothing has ended
         if k:
-            self.sim.set_poses(ops.tensor(ids), self._start_pose.expand(k, 3).clone())
-            self._goals_a[ids] = ops.view(sample_goals(self.stage, k, self._rng, dtype=torch.float64))
-            self._steps_a[ids] = 0
-            self._prev_action_a[ids] = 0.0
-            ranges = self._observe_lidar(self._start_ranges_a[:k])
-            self._ranges_a[ids] = ranges
-            polar = self._goal_polar(self._start_poses_a[:k], self._goals_a[ids])
-            lidar, goal, prev = self._normalise(ranges, polar, self._prev_action_a[ids])
-        flags = ops.zeros((n, len(OUTCOME_COLUMNS)), torch.bool)  # nothing has ended at a reset
+            parts = self._reset_robots(ids)
         if k == n:
-            return self._pack(lidar, goal, prev, flags)
+            return self._pack(parts, flags)
         # A partial reset: only the masked rows are ever read. EnvBase.reset merges this output into its input with
-        # ``where(~_reset, ...)`` (torchrl.envs.utils._update_during_reset), so every other row comes from the input
-        # tensordict; they are left at zero here instead of being copied from the last step.
-        parts = [ops.zeros((n, width), torch.float32) for width in (self.config.beams, 2, 2)]
+        # ``where(~_reset, ...)``, so every other row comes from the input tensordict; they are left at zero here
+        # instead of being copied from the last step.
+        full = [torch.zeros(n, width, device=self.device) for width in (self.config.beams, 2, 2)]
         if k:
-            for full, value in zip(parts, (lidar, goal, prev)):
-                full[ids] = value
-        return self._pack(*parts, flags)
+            for whole, value in zip(full, parts):
+                whole[ids] = value
+        return self._pack(tuple(full), flags)
+
+    def _reset_robots(self, ids: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Start a new episode for robots ``ids``: the start pose, a new goal, zeroed counters; returns their first
+        normalised observation parts."""
+        k = ids.numel()
+        start = self._start_pose.expand(k, 3)
+        self.sim.set_poses(ids, start.clone())
+        self._goals[ids] = sample_goals(self.stage, k, self._rng, dtype=torch.float64)
+        self._steps[ids] = 0
+        self._prev_action[ids] = 0.0
+        ranges = self._observe_lidar(self._start_ranges.expand(k, -1))
+        self._ranges[ids] = ranges
+        return self.observation.parts(ranges, goal_polar(start, self._goals[ids]), self._prev_action[ids])
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        cfg, task, ops = self.config, self.task, self._ops
-        xp = ops.xp
+        cfg, task = self.config, self.task
         action = self._validated_action(tensordict.get("action", None))
-        velocity = ops.cast(action, torch.float64) * self._velocity_scale_a
+        velocity = action.to(torch.float64) * self._velocity_scale
         if cfg.real_time:
             self._pace()
-        self.sim.advance(ops.tensor(velocity[:, 0]), ops.tensor(velocity[:, 1]), task.control_period)
-        self._steps_a += 1
-        self._prev_action_a[:] = action
-        poses = ops.view(self.sim.poses())
-        self._ranges_a[:] = self._observe_lidar(ops.view(self.sim.scan()))
-        polar = self._goal_polar(poses, self._goals_a)
+        self.sim.advance(velocity[:, 0], velocity[:, 1], task.control_period)
+        self._steps += 1
+        self._prev_action.copy_(action)
+        self._ranges.copy_(self._observe_lidar(self.sim.scan()))
+        polar = goal_polar(self.sim.poses().to(self.device), self._goals)
 
         # Checks in the study's order: goal, then collision, then timeout (turtle_env/turtle.py): one outcome code
-        # per robot, 0 running, 1 success, 2 collision, 3 timeout, and every flag and reward read from a table by it
-        # (two lookups instead of ~20 small boolean ops).
+        # per robot, 0 running, 1 success, 2 collision, 3 timeout, and every flag and reward read from a table by it.
         success = polar[:, 0] < task.goal_radius
         if cfg.collision_check == "clearance":
-            hit = ops.view(self.sim.clearance()) < task.collision_distance
+            hit = self.sim.clearance().to(self.device) < task.collision_distance
         else:
-            hit = (xp.amin(self._ranges_a, -1) < task.collision_distance) | ops.view(self.sim.in_contact())
-        outcome = xp.where(success, 1, xp.where(hit, 2, (self._steps_a >= self.max_steps) * 3))
-        flags = self._outcome_flags[outcome]  # [N, 6]: the columns of OUTCOME_COLUMNS
-        reward = self._outcome_rewards[outcome]  # [N, 1]
-
-        lidar, goal, prev = self._normalise(self._ranges_a, polar, action)
-        return self._pack(lidar, goal, prev, flags, reward=reward)
+            hit = (self._ranges.amin(-1) < task.collision_distance) | self.sim.in_contact().to(self.device)
+        timeout = (self._steps >= self.max_steps).long() * 3
+        outcome = torch.where(success, 1, torch.where(hit, 2, timeout))
+        parts = self.observation.parts(self._ranges, polar, action)
+        return self._pack(parts, self._outcome_flags[outcome], reward=self._outcome_rewards[outcome])
 
     def _pace(self) -> None:
         """Real-time mode: at most one step per control period of wall clock (the study's 6.67 Hz loop)."""

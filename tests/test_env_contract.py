@@ -72,46 +72,6 @@ def test_same_seed_same_rollout_and_different_seed_differs(backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("options", [{}, {"normalization": "tanh", "collision_check": "paper", "timeout": "terminate"}])
-def test_numpy_math_on_the_cpu_matches_the_torch_math_of_other_devices(backend, options):
-    """A CPU env runs its own math on numpy views of its tensors; an env on a GPU runs the same expressions on torch.
-    Both modules bound on the CPU: the same seed and actions give the same rollout, resets and clipping included."""
-    from tb3nav.envs.nav_env import _ArrayOps
-
-    def run(xp):
-        env = make(backend, stage="4", num_robots=6, seed=3, max_steps=15, **options)
-        env._bind_arrays(_ArrayOps(xp, env.device))
-        td = env.reset()
-        outs = []
-        for action in random_actions(6, 80, seed=5) * 1.3:  # some actions out of the box: clipped
-            stepped, td = env.step_and_maybe_reset(td.set("action", action))
-            out = stepped["next"].select(*keys, "observation", "prev_action").clone()
-            out["reset_observation"] = td["observation"].clone()  # after step_and_maybe_reset's partial resets
-            outs.append(out)
-        env.close()
-        return torch.stack(outs)
-
-    keys = ("reward", "done", "terminated", "truncated", "success", "collision", "timeout")
-    on_numpy, on_torch = run(np), run(torch)
-    assert int(on_numpy["done"].sum()) >= 6  # episodes ended and robots were reset on the way
-    for key in keys:
-        assert torch.equal(on_numpy[key], on_torch[key]), key
-    # tanh, atan2 and hypot may round differently in the two modules (float32 ulps), nothing else differs
-    for key in ("observation", "prev_action", "reset_observation"):
-        assert on_numpy[key].dtype == on_torch[key].dtype == torch.float32
-        torch.testing.assert_close(on_numpy[key], on_torch[key], rtol=0, atol=1e-6)
-
-
-def test_the_math_runs_on_numpy_only_for_small_cpu_batches():
-    from tb3nav.envs.nav_env import _ArrayOps
-
-    assert make("pybullet", num_robots=32, beams=360)._ops.xp is np  # 11,520 elements: torch would use one thread
-    big = make("tensor", num_robots=_ArrayOps.TORCH_GRAIN_SIZE // 10 + 1, beams=10)
-    assert big._ops.xp is torch  # torch's threads split these arrays
-    big.close()
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_partial_reset_leaves_other_robots_untouched(backend):
     env = make(backend, stage="1", num_robots=4, lidar_noise=False)
     td = env.reset()

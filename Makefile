@@ -25,9 +25,9 @@ test: $(STAMP)
 test-all: $(STAMP)
 	WANDB_MODE=offline $(PY) -m pytest -q $(ARGS)
 
-## Env throughput benchmark -> results/bench_env.json
+## Env throughput benchmark -> results/bench_env.json (ARGS="--baseline REV": against another commit)
 bench-env: $(STAMP)
-	$(PY) -m tb3nav.recipes.bench_env $(ARGS)
+	$(PY) -m benchmarks.bench_env $(ARGS)
 
 ## Learner speed (updates/s, replayed transitions/s) -> results/bench_learner.json
 bench-learner: $(STAMP)
@@ -35,11 +35,11 @@ bench-learner: $(STAMP)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json
 agreement: $(STAMP)
-	$(PY) -m tb3nav.recipes.backend_agreement $(ARGS)
+	$(PY) -m benchmarks.backend_agreement $(ARGS)
 
 ## A random rollout on every stage: one PNG per stage and a GIF under results/demo/
 demo: $(STAMP)
-	$(PY) -m tb3nav.recipes.demo_env $(ARGS)
+	$(PY) -m benchmarks.demo_env $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -37,7 +37,7 @@ from torchrl.envs import EnvBase
 from tb3nav.envs.observation import NORMALIZATIONS, ObservationPipeline, goal_polar
 from tb3nav.envs.simulator import NavSimulator, beam_angles
 from tb3nav.envs.stages import Stage, known_stages, load_stage, robot_facts, sample_goals, task_facts
-from tb3nav.envs.tensor_sim import SCAN_KERNELS, TensorSimulator
+from tb3nav.envs.tensor_sim import TensorSimulator
 
 __all__ = ["NavEnvConfig", "TurtleBot3NavEnv", "make_env", "make_simulator", "OBSERVATION_KEYS", "INFO_KEYS"]
 
@@ -56,8 +56,6 @@ _CHOICES: dict[str, tuple] = {
     "normalization": NORMALIZATIONS,
     "collision_check": ("clearance", "paper"),
     "timeout": ("truncate", "terminate"),
-    "ray_api": ("auto", "c", "python"),
-    "scan_kernel": SCAN_KERNELS,
 }
 
 
@@ -73,8 +71,7 @@ class NavEnvConfig:
             code's indices 0, 39, …, 351).
         backend: ``pybullet`` (reference) or ``tensor`` (analytic, batched torch; stage 6's free walls are static).
         motion: ``kinematic`` (exact unicycle) or ``dynamic`` (PyBullet wheel motors, ``physics_dt`` sub-steps).
-        physics_dt: physics sub-step of the dynamic mode; 1/60 s tracked the unicycle as well as 1/240 s
-            (shared/notes/performance.md).
+        physics_dt: physics sub-step of the dynamic mode; 1/60 s tracks the unicycle as well as 1/240 s.
         lidar_noise: add Gaussian range noise (Gazebo's LDS-01 model: σ = 0.01 m) to the observed beams.
         lidar_noise_std: σ of that noise, in metres.
         max_linear_velocity: m/s at action[0] = 1 (Burger: 0.22; the study's code: 0.1).
@@ -89,23 +86,7 @@ class NavEnvConfig:
         timeout: ``truncate`` (default: a timeout is not a terminal state) or ``terminate`` (the study's).
         real_time: pace each step to 0.15 s of wall clock (6.67 Hz), as the study's Gazebo loop ran.
         ray_threads: ``numThreads`` of PyBullet's ``rayTestBatch`` (0: all cores).
-        ray_api: ``pybullet`` only: how the LIDAR's ray batches reach Bullet. ``auto`` (default): through Bullet's C
-            API where it is reachable (the command ``rayTestBatch`` sends, results read as one array, identical
-            values: :mod:`tb3nav.envs.bullet_capi`), else ``rayTestBatch``; ``c``: the C API or an error;
-            ``python``: ``rayTestBatch``.
-        sim_processes: ``pybullet`` only: split the robots over this many worker processes, each with its own
-            PyBullet client casting serially (:class:`tb3nav.envs.sharded_sim.ShardedSimulator`; pybullet holds the
-            GIL, so a second core needs a second process). The env itself stays one object in this process, so
-            everything else (seeding included) is unchanged. 1: no workers.
-        sim_threads: ``pybullet`` only: split the robots over this many PyBullet worlds in this process, stepped
-            and scanned side by side by as many threads (:class:`tb3nav.envs.threaded_sim.ThreadedSimulator`;
-            needs Bullet's C API, ``ray_api`` auto or c, which releases the GIL). Results identical to one world.
-            1: one world.
         device: torch device of the env's tensors (``tensor`` backend: where it computes).
-        scan_kernel: ``tensor`` only: ``matmul`` (default: eager torch, the faster one at 360 beams on CPU) or
-            ``fused`` (one ``torch.compile`` kernel for the scan and the clearance, compiled when the env is built,
-            4-15 s on CPU: 2.3-2.5x faster scans at 10 beams on 2 CPU cores, slower at 360; needs a C++ compiler,
-            or Triton on a GPU). See :class:`tb3nav.envs.tensor_sim.TensorSimulator`.
     """
 
     stage: str = "1"
@@ -125,11 +106,7 @@ class NavEnvConfig:
     timeout: str = "truncate"
     real_time: bool = False
     ray_threads: int = 0
-    ray_api: str = "auto"
-    sim_processes: int = 1
-    sim_threads: int = 1
     device: str = "cpu"
-    scan_kernel: str = "matmul"
 
     def validate(self) -> "NavEnvConfig":
         """Raise ``ValueError`` naming the field and its allowed values for any bad option."""
@@ -155,47 +132,20 @@ class NavEnvConfig:
             raise ValueError(f"env.lidar_noise_std: must be >= 0, got {self.lidar_noise_std!r}")
         if self.ray_threads < 0:
             raise ValueError(f"env.ray_threads: must be >= 0, got {self.ray_threads!r}")
-        # the two ways of splitting the PyBullet robots over cores, and what each one runs
-        for name, runs in (("sim_processes", "runs in worker processes"), ("sim_threads", "runs worlds in threads")):
-            count = getattr(self, name)
-            if int(count) != count or not 1 <= count <= self.num_robots:
-                raise ValueError(f"env.{name}: must be an integer in [1, num_robots={self.num_robots}], got {count!r}")
-            if count > 1 and self.backend != "pybullet":
-                raise ValueError(f"env.{name}: only the 'pybullet' backend {runs}, got {count} with backend "
-                                 f"{self.backend!r} (use 1)")
-        if self.scan_kernel != "matmul" and self.backend != "tensor":
-            raise ValueError(f"env.scan_kernel: {self.scan_kernel!r} is a kernel of the 'tensor' backend, got backend "
-                             f"{self.backend!r} (use 'matmul', the default, or backend 'tensor')")
-        if self.sim_threads > 1 and self.sim_processes > 1:
-            raise ValueError(f"env.sim_threads: {self.sim_threads} threads and env.sim_processes: "
-                             f"{self.sim_processes} processes cannot be combined; set one of them to 1")
-        if self.sim_threads > 1 and self.ray_api == "python":
-            raise ValueError("env.sim_threads: threads run side by side only through Bullet's C API; "
-                             "env.ray_api='python' would make them take turns (use 'auto' or 'c')")
         return self
 
 
 def make_simulator(config: NavEnvConfig, stage: Stage, angles: torch.Tensor) -> NavSimulator:
     """Build the backend ``config.backend`` for ``stage`` casting ``angles``."""
     if config.backend == "pybullet":
-        common = {"motion": config.motion, "physics_dt": config.physics_dt}
-        if config.sim_processes > 1:
-            from tb3nav.envs.sharded_sim import ShardedSimulator
-
-            return ShardedSimulator(stage, config.num_robots, angles, processes=int(config.sim_processes),
-                                    ray_api=config.ray_api, **common)
-        if config.sim_threads > 1:  # needs the C API: ray_api "python" is refused by validate()
-            from tb3nav.envs.threaded_sim import ThreadedSimulator
-
-            return ThreadedSimulator(stage, config.num_robots, angles, threads=int(config.sim_threads), **common)
         from tb3nav.envs.pybullet_sim import PyBulletSimulator
 
-        return PyBulletSimulator(stage, config.num_robots, angles, ray_threads=config.ray_threads,
-                                 ray_api=config.ray_api, **common)
+        return PyBulletSimulator(stage, config.num_robots, angles, motion=config.motion, physics_dt=config.physics_dt,
+                                 ray_threads=config.ray_threads)
     if config.backend == "tensor":
         if config.motion != "kinematic":
             raise ValueError("env.motion: the tensor backend supports only 'kinematic'")
-        return TensorSimulator(stage, config.num_robots, angles, device=config.device, scan_kernel=config.scan_kernel)
+        return TensorSimulator(stage, config.num_robots, angles, device=config.device)
     raise ValueError(f"env.backend: {config.backend!r} is not one of 'pybullet', 'tensor'")
 
 

@@ -21,12 +21,11 @@ from __future__ import annotations
 import abc
 import math
 
-import numpy as np
 import torch
 
 from tb3nav.envs.stages import RobotFacts, Stage, robot_facts
 
-__all__ = ["NavSimulator", "gazebo_beam_angles", "beam_angles", "unicycle_step"]
+__all__ = ["NavSimulator", "gazebo_beam_angles", "beam_angles"]
 
 
 def gazebo_beam_angles(facts: RobotFacts | None = None) -> torch.Tensor:
@@ -149,28 +148,3 @@ class NavSimulator(abc.ABC):
             self.close()
         except Exception:  # pragma: no cover - interpreter shutdown
             pass
-
-
-def unicycle_step(poses, linear, angular, duration: float):
-    """Exact integration of the unicycle ``x' = v cos θ, y' = v sin θ, θ' = ω`` over ``duration`` with constant
-    (v, ω). Shared by every kinematic backend so that they agree to rounding. Returns new ``[N, 3]`` poses, yaw
-    wrapped to (−π, π].
-
-    Takes torch tensors (the tensor backend, on any device) or numpy arrays (the PyBullet backend, whose poses live
-    in numpy: on its ``[N]`` arrays one numpy call costs ~1 µs against ~4 µs for torch's dispatch, measured) and
-    returns the same kind; the arithmetic is the same expression either way."""
-    xp = np if isinstance(poses, np.ndarray) else torch
-    x, y, th = poses[:, 0], poses[:, 1], poses[:, 2]
-    dth = angular * duration
-    th1 = th + dth
-    small = xp.abs(dth) < 1e-9
-    safe_w = xp.where(small, 1.0, angular)
-    dx_arc = linear / safe_w * (xp.sin(th1) - xp.sin(th))
-    dy_arc = -linear / safe_w * (xp.cos(th1) - xp.cos(th))
-    mid = th + 0.5 * dth
-    dx_line = linear * duration * xp.cos(mid)
-    dy_line = linear * duration * xp.sin(mid)
-    x1 = x + xp.where(small, dx_line, dx_arc)
-    y1 = y + xp.where(small, dy_line, dy_arc)
-    th1 = xp.arctan2(xp.sin(th1), xp.cos(th1))
-    return xp.concatenate([x1[:, None], y1[:, None], th1[:, None]], -1)  # numpy's stack: 5.6 against 2.6 µs here

@@ -27,6 +27,8 @@ from tb3nav.platform.algorithm import Algorithm
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
+if str(ROOT) not in sys.path:  # the developer tools under benchmarks/ (outside the wheel) are importable by tests
+    sys.path.append(str(ROOT))
 
 
 def random_body_velocities(n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

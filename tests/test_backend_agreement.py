@@ -1,8 +1,8 @@
 """The tensor backend against PyBullet (kinematic, noise off): LIDAR ranges, motion, contact, and the whole env.
 
-Issue 5's criteria, on every stage: rays meeting a surface within 60 degrees of head-on agree within 1 mm, misses
+The criteria, on every stage: rays meeting a surface within 60 degrees of head-on agree within 1 mm, misses
 are identical, the 99.9th percentile of all differences is within 5 mm. Two measured exceptions are asserted
-apart, with their own bounds, instead of being hidden (recipes/backend_agreement.py reports them in full):
+apart, with their own bounds, instead of being hidden (benchmarks/backend_agreement.py reports them in full):
 - *edge rays* (passing within 1 mm of a box corner or a cylinder's silhouette) can differ by metres: Bullet's
   ray-triangle test accepts hits ~1e-4 of a triangle's size outside its edges, and cylinders are 64-gons there;
 - stage 6's free walls are ``GEOM_BOX`` bodies in the PyBullet backend, whose collision margin shortens head-on
@@ -22,7 +22,8 @@ from tb3nav.envs.pybullet_sim import PyBulletSimulator  # noqa: E402
 from tb3nav.envs.simulator import gazebo_beam_angles  # noqa: E402
 from tb3nav.envs.stages import known_stages, load_stage, robot_facts, task_facts  # noqa: E402
 from tb3nav.envs.tensor_sim import TensorSimulator  # noqa: E402
-from tb3nav.recipes.backend_agreement import HEAD_ON_DEG, TAIL_M, compare_stage, exact_clearance  # noqa: E402
+from benchmarks.backend_agreement import HEAD_ON_DEG, TAIL_M, compare_stage  # noqa: E402
+from exact_geometry import exact_clearance, exact_ranges  # noqa: E402
 
 POSES_PER_STAGE = 500
 RMAX = robot_facts().lidar_range_max
@@ -61,16 +62,6 @@ def test_tensor_ranges_agree_with_exact_geometry(stage_report):
     steep = raw["clean"] & ~(raw["incidence_deg"] > 80)
     assert float(err[steep].max()) < 1e-5
     assert float(err[raw["clean"]].max()) < 1e-3
-
-
-def test_the_fused_kernel_is_reported_against_exact_geometry_and_matmul():
-    report = compare_stage("2", 64, seed=3, fused=True)  # stage 2: walls and cylinders; one compile
-    raw = report["_raw"]
-    err = (raw["fused"] - raw["exact"]).abs()
-    assert report["fused_vs_exact"]["max_m"] == pytest.approx(float(err.max()))
-    assert report["fused_vs_exact"]["steep_max_m"] < 1e-5 and report["fused_vs_exact"]["miss_mismatches"] == 0
-    assert report["fused_vs_matmul"]["clean_max_m"] < 1e-5
-    assert "fused_vs_exact" not in compare_stage("1", 8, seed=3)  # off unless asked
 
 
 @pytest.mark.parametrize("stage_name", ["2", "4", "6"])
@@ -171,8 +162,6 @@ def test_env_level_rollouts_agree(beams):
 
 def test_head_on_criterion_uses_the_hit_normal():
     """Incidence from the analytic normal: a wall seen at 0, 45 and 80 degrees (stage 1, LIDAR at the origin)."""
-    from tb3nav.recipes.backend_agreement import exact_ranges
-
     angles = torch.tensor([0.0, math.pi / 4, math.radians(80)], dtype=torch.float64)
     pose = torch.tensor([[0.032, 0.0, 0.0]], dtype=torch.float64)
     out = exact_ranges(load_stage("1"), pose, angles)

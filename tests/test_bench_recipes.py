@@ -5,15 +5,18 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
 PY = sys.executable
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run(args, tmp_path):
-    out = subprocess.run([PY, "-m", *args], cwd=tmp_path, capture_output=True, text=True, timeout=600,
+def _run(args, cwd):
+    """``python -m args`` in ``cwd`` (the repo root for the developer tools under benchmarks/)."""
+    out = subprocess.run([PY, "-m", *args], cwd=cwd, capture_output=True, text=True, timeout=600,
                          env={"WANDB_MODE": "disabled", "PATH": "/usr/bin:/bin"})
     assert out.returncode == 0, out.stderr[-3000:]
     return out
@@ -34,9 +37,34 @@ def test_bench_learner_writes_records(tmp_path):
 
 
 def test_demo_writes_a_picture_per_stage_and_a_gif(tmp_path):
-    _run(["tb3nav.recipes.demo_env", "--out", str(tmp_path / "demo"), "--steps", "4", "--beams", "10"], tmp_path)
+    _run(["benchmarks.demo_env", "--out", str(tmp_path / "demo"), "--steps", "4", "--beams", "10"], ROOT)
     pictures = sorted((tmp_path / "demo").glob("stage*.png"))
     assert [p.name for p in pictures] == [f"stage{k}.png" for k in range(1, 7)]
     assert np.asarray(Image.open(pictures[0])).shape == (480, 480, 3)
     gif = Image.open(tmp_path / "demo" / "random_rollout_stage4.gif")
     assert gif.n_frames == 5
+
+
+def test_bench_env_measures_a_case_and_lists_the_grid():
+    from benchmarks import bench_env
+
+    case = {"backend": "tensor", "motion": "kinematic", "stage": "1", "beams": 10, "robots": 2}
+    out = _run(["benchmarks.bench_env", "--worker", json.dumps(case), "--min-time", "0.01", "--repeats", "2"], ROOT)
+    record = json.loads(out.stdout.strip().splitlines()[-1])
+    assert {k: record[k] for k in case} == case and record["robot_steps_per_s"] > 0 and len(record["windows"]) == 2
+    cases = bench_env.grid(quick=False)
+    pybullet = {(c["motion"], c["beams"], c["robots"]) for c in cases if c["backend"] == "pybullet"}
+    assert pybullet == {(m, b, n) for m in ("kinematic", "dynamic") for b in (10, 360) for n in (1, 8, 32, 128)}
+    tensor = {(c["stage"], c["robots"]) for c in cases if c["backend"] == "tensor"}
+    assert {("4", 4096), ("6", 4096)} <= tensor
+    assert all(c in cases for c in bench_env.BASELINE_CASES)
+
+
+def test_bench_env_import_root_points_tb3nav_at_another_tree(tmp_path):
+    """What --baseline runs on: ``tb3nav`` assembled from a tree's package-dir mapping wins over the installed one."""
+    from benchmarks import bench_env
+
+    path = bench_env.import_root(ROOT, tmp_path / "path")
+    out = subprocess.run([PY, "-c", "import tb3nav.envs.nav_env as m; print(m.__file__)"], capture_output=True,
+                         text=True, env={"PYTHONPATH": str(path), "PATH": "/usr/bin:/bin"}, cwd=tmp_path, check=True)
+    assert Path(out.stdout.strip()).is_relative_to(path / "tb3nav" / "envs")

@@ -220,10 +220,6 @@ def test_bad_inputs_raise_clear_errors():
         TurtleBot3NavEnv(motion="teleport")
     with pytest.raises(ValueError, match=r"env.backend"):
         TurtleBot3NavEnv(backend="gazebo")
-    with pytest.raises(ValueError, match=r"env.scan_kernel: 'loop' is not one of 'matmul', 'fused'"):
-        TurtleBot3NavEnv(backend="tensor", scan_kernel="loop")
-    with pytest.raises(ValueError, match=r"env.scan_kernel: 'fused' is a kernel of the 'tensor' backend"):
-        TurtleBot3NavEnv(backend="pybullet", scan_kernel="fused")
     with pytest.raises(ValueError, match=r"unknown option"):
         TurtleBot3NavEnv(stages="1")
     env = make("pybullet", num_robots=2)
@@ -292,127 +288,32 @@ def test_real_time_mode_paces_steps_to_the_control_period():
     env.close()
 
 
-def test_parallel_env_splits_robots_over_processes():
-    """make_parallel_env: [processes, N / processes] robots, worker i seeded seed + i, stepping exactly like a single
-    env of its robots (the parent waits without spinning: YieldingParallelEnv); an uneven split is a clear error."""
-    from tb3nav.envs.parallel import YieldingParallelEnv, make_parallel_env
+def test_torchrl_parallel_env_runs_one_env_per_process():
+    """Several processes are TorchRL's own ParallelEnv over make_env: its first worker, seeded as a single env,
+    steps exactly like one."""
+    from functools import partial
 
-    cfg = NavEnvConfig(stage="2", num_robots=4, beams=10, backend="tensor")
-    with pytest.raises(ValueError, match="4 robots do not split evenly over 3 processes"):
-        make_parallel_env(cfg, processes=3)
-    with pytest.raises(ValueError, match="processes: must be an int >= 1"):
-        make_parallel_env(cfg, processes=0)
-    env = make_parallel_env(cfg, processes=2, seed=5)
-    twin = make_env(dataclasses.replace(cfg, num_robots=2, ray_threads=1), seed=6)  # worker 1's twin
+    from torchrl.envs import ParallelEnv
+
+    cfg = NavEnvConfig(stage="2", num_robots=2, beams=10, backend="tensor")
+    env = ParallelEnv(2, partial(make_env, cfg))
+    env.set_seed(5)
+    twin = make_env(cfg, seed=5)  # worker 0's twin
     try:
-        assert isinstance(env, YieldingParallelEnv) and tuple(env.batch_size) == (2, 2)
         td, twin_td = env.reset(), twin.reset()
-        assert torch.equal(td["observation"][1], twin_td["observation"])
+        assert tuple(env.batch_size) == (2, 2)
+        assert torch.equal(td["observation"][0], twin_td["observation"])
         gen = torch.Generator().manual_seed(0)
-        for _ in range(8):
+        for _ in range(4):
             action = torch.rand(2, 2, 2, generator=gen) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
-            td["action"], twin_td["action"] = action, action[1].clone()
+            td["action"], twin_td["action"] = action, action[0].clone()
             out, td = env.step_and_maybe_reset(td)
             twin_out, twin_td = twin.step_and_maybe_reset(twin_td)
-            assert torch.equal(out["next", "observation"][1], twin_out["next", "observation"])
-            assert torch.equal(out["next", "reward"][1], twin_out["next", "reward"])
+            assert torch.equal(out["next", "observation"][0], twin_out["next", "observation"])
+            assert torch.equal(out["next", "reward"][0], twin_out["next", "reward"])
     finally:
         env.close()
         twin.close()
-
-
-#: the two ways of splitting the PyBullet robots over cores: (config field, simulator class)
-SPLITS = [("sim_processes", "ShardedSimulator"), ("sim_threads", "ThreadedSimulator")]
-
-
-@pytest.mark.parametrize(("field", "simulator"), SPLITS)
-def test_split_simulator_steps_exactly_like_one_world(field, simulator):
-    """sim_processes=2 (worker processes) or sim_threads=2 (worlds in threads): the env stays one object in this
-    process; the same seed gives the same observations, rewards and outcomes as one world, step for step (kinematic:
-    bit for bit), through partial resets. Bad values are clear errors naming the field."""
-    with pytest.raises(ValueError, match=f"env.{field}"):
-        NavEnvConfig(num_robots=2, **{field: 3}).validate()
-    with pytest.raises(ValueError, match=f"env.{field}: only the 'pybullet' backend"):
-        NavEnvConfig(num_robots=4, backend="tensor", **{field: 2}).validate()
-    cfg = NavEnvConfig(stage="2", num_robots=5, beams=360, max_steps=6)
-    one, two = make_env(cfg, seed=3), make_env(dataclasses.replace(cfg, **{field: 2}), seed=3)
-    try:
-        assert type(two.sim).__name__ == simulator and two.sim.bounds == [(0, 3), (3, 5)]
-        td_one, td_two = one.reset(), two.reset()
-        assert torch.equal(td_one["observation"], td_two["observation"])
-        gen = torch.Generator().manual_seed(1)
-        ended = 0
-        for _ in range(14):
-            action = torch.rand(5, 2, generator=gen) * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])
-            td_one["action"], td_two["action"] = action, action.clone()
-            out_one, td_one = one.step_and_maybe_reset(td_one)
-            out_two, td_two = two.step_and_maybe_reset(td_two)
-            for key in ("observation", "reward", "terminated", "truncated", "collision"):
-                assert torch.equal(out_one["next", key], out_two["next", key]), key
-            assert torch.equal(one.poses(), two.poses())
-            ended += int(out_one["next", "done"].sum())
-        assert ended >= 5  # the step limit of 6 forces partial resets
-        assert torch.equal(one.sim.in_contact(), two.sim.in_contact())
-    finally:
-        one.close()
-        two.close()
-    two.close()  # idempotent
-
-
-def _split_simulator(simulator: str, stage, n: int, angles, motion: str):
-    if simulator == "ShardedSimulator":
-        from tb3nav.envs.sharded_sim import ShardedSimulator
-
-        return ShardedSimulator(stage, n, angles, processes=2, motion=motion)
-    from tb3nav.envs.threaded_sim import ThreadedSimulator
-
-    return ThreadedSimulator(stage, n, angles, threads=2, motion=motion)
-
-
-@pytest.mark.parametrize(("stage_key", "simulator"), [("1", "ShardedSimulator"), ("1", "ThreadedSimulator"),
-                                                      ("6", "ThreadedSimulator")])
-def test_split_simulator_dynamic_mode_matches_one_world(stage_key, simulator):
-    """Physics in two worlds at once (threads: side by side without the GIL) moves every robot as one world does;
-    stage 6 adds its free walls, restored by a partial reset."""
-    from tb3nav.envs.pybullet_sim import PyBulletSimulator
-
-    ang = beam_angles(10)[0]
-    stage = load_stage(stage_key)
-    one = PyBulletSimulator(stage, 3, ang, motion="dynamic")
-    two = _split_simulator(simulator, stage, 3, ang, "dynamic")
-    try:
-        gen = torch.Generator().manual_seed(2)
-        for step in range(8):
-            linear, angular = random_body_velocities(3, gen)
-            one.advance(linear, angular, 0.15)
-            two.advance(linear, angular, 0.15)
-            assert torch.allclose(one.poses(), two.poses(), atol=1e-8, rtol=0)
-            assert torch.allclose(one.scan(), two.scan(), atol=1e-5, rtol=0)
-            if step == 4:
-                start = torch.tensor([stage.start_pose], dtype=torch.float64)
-                one.set_poses(torch.tensor([2]), start)
-                two.set_poses(torch.tensor([2]), start)
-    finally:
-        one.close()
-        two.close()
-
-
-def test_sharded_simulator_reports_worker_errors():
-    from tb3nav.envs.sharded_sim import ShardedSimulator, shard_bounds
-
-    assert shard_bounds(7, 3) == [(0, 3), (3, 5), (5, 7)]
-    with pytest.raises(ValueError, match="env.sim_processes"):
-        ShardedSimulator(load_stage("1"), 1, beam_angles(10)[0], processes=2)
-    sim = ShardedSimulator(load_stage("1"), 2, beam_angles(10)[0], processes=2, motion="kinematic")
-    try:
-        with pytest.raises(ValueError, match="advance: linear and angular must hold 2 values"):
-            sim.advance(torch.zeros(3), torch.zeros(3), 0.15)
-        with pytest.raises(RuntimeError, match="shard 1"):  # a failure inside a worker comes back with its traceback
-            sim._broadcast("no_such_command")
-        sim.advance(torch.full((2,), 0.2), torch.zeros(2), 0.15)  # still usable afterwards
-        assert sim.poses()[:, 0].tolist() == pytest.approx([load_stage("1").start_pose[0] + 0.03] * 2)
-    finally:
-        sim.close()
 
 
 @pytest.mark.parametrize("stage", known_stages())

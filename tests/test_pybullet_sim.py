@@ -7,7 +7,6 @@ import math
 import pybullet as p
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs
 
 from conftest import random_body_velocities
 from tb3nav.envs.pybullet_sim import MAX_RAYS_PER_CALL, PyBulletSimulator
@@ -198,8 +197,7 @@ def test_many_robots_scan_like_each_alone():
 
 def test_dynamic_robots_move_as_if_alone_in_their_world():
     """Each copy's physics is independent of the others' (sorted contact pairs: deterministicOverlappingPairs), so a
-    robot's dynamic trajectory does not depend on N, on its copy's place or on a split over processes. Without the
-    sorting, robots 2 and 3 of a world of 4 drifted 8 cm from the same two robots alone in 5 steps."""
+    robot's dynamic trajectory does not depend on N or on its copy's place."""
     ang = beam_angles(10)[0]
     four = PyBulletSimulator(load_stage("1"), 4, ang, motion="dynamic")
     two = PyBulletSimulator(load_stage("1"), 2, ang, motion="dynamic")
@@ -223,7 +221,7 @@ def test_stage6_free_walls_restored_after_push():
     sim = PyBulletSimulator(stage, 1, beam_angles(10)[0], motion="dynamic")
     try:
         k = sim._free_walls.index(wall)
-        body = int(sim._free_bodies[0, k])
+        body = sim._free_bodies[0][k]
         rest = p.getBasePositionAndOrientation(body, physicsClientId=sim._client)
         # Face the wall from below (+y heading), base box front 2 cm from its face, and drive into it.
         start_y = wall.center[1] - wall.size[1] / 2 - 0.038 - 0.02
@@ -278,69 +276,6 @@ def test_lidar_inside_an_obstacle_reads_zero_clearance_and_contact(motion):
         sim.close()
 
 
-def test_bench_env_writes_the_required_fields(tmp_path):
-    from tb3nav.recipes import bench_env
-
-    budget = (0.02, 2, 0.5)
-    rec = bench_env.bench_single("pybullet", "kinematic", "1", 10, 2, budget, {"ray_threads": 0, "repeats": 3})
-    windows = rec["robot_steps_per_s_windows"]
-    assert len(windows) == 3 and sorted(windows)[1] == pytest.approx(rec["robot_steps_per_s"], abs=0.1)
-    assert bench_env.empty_world_ray_ceiling(rays=1000, repeats=2) > 1e4
-    required = {"backend", "motion", "stage", "beams", "robots", "robot_steps_per_s", "scan_ms", "motion_ms",
-                "steps_measured", "processes", "vs_gazebo"}
-    assert required <= rec.keys()
-    assert rec["robots"] == 2 and rec["beams"] == 10 and rec["processes"] == 1
-    assert rec["robot_steps_per_s"] > 0 and rec["scan_ms"] > 0 and rec["motion_ms"] > 0
-    assert rec["vs_gazebo"] == pytest.approx(rec["robot_steps_per_s"] / 6.67, rel=1e-2)
-    jobs = bench_env.grid(quick=False, backends=["pybullet"])
-    grid = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single}
-    assert grid == {(m, b, n) for m in ("kinematic", "dynamic") for b in (10, 360) for n in (1, 8, 32, 128)}
-    assert any(j[0] is bench_env.bench_two_processes and j[5] == 32 for j in jobs)
-    baseline = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single_raytestbatch}
-    assert baseline == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}
-    assert rec["ray_api"] in ("c", "python")
-    threaded = {(j[2], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_sim_threads}
-    assert threaded == {(m, b, 32) for m in ("kinematic", "dynamic") for b in (10, 360)}
-
-
-def test_bench_env_records_name_the_code_they_measured(monkeypatch):
-    import re
-    import shutil
-    import subprocess
-    from pathlib import Path
-
-    from tb3nav.recipes import bench_env
-
-    checkout = (Path(bench_env.__file__).resolve().parent.parent / ".git").exists() and shutil.which("git")
-    commit = bench_env._code_commit()
-    if checkout:
-        assert re.fullmatch(r"[0-9a-f]{7,40}(\+dirty)?", commit), commit
-    else:
-        assert commit is None
-
-    def no_git(*args, **kwargs):
-        raise FileNotFoundError("git")
-
-    monkeypatch.setattr(subprocess, "run", no_git)
-    assert bench_env._code_commit() is None
-
-
-def test_two_process_records_carry_their_ratio_to_plain_processes():
-    from tb3nav.recipes import bench_env
-
-    def rec(mode, rate, motion="kinematic", processes=2):
-        return {"mode": mode, "robot_steps_per_s": rate, "motion": motion, "beams": 360, "robots": 32,
-                "processes": processes}
-
-    records = [rec("single", 2000.0, processes=1), rec("collector_workers", 3000.0), rec("raw_processes", 4000.0),
-               rec("sharded_sim", 1000.0, motion="dynamic")]
-    bench_env.add_ratios_to_raw_processes(records)
-    assert records[1]["ratio_to_raw_processes"] == 0.75
-    assert "ratio_to_raw_processes" not in records[0]  # one process
-    assert "ratio_to_raw_processes" not in records[2]  # the baseline itself
-    assert "ratio_to_raw_processes" not in records[3]  # no dynamic plain-process run to compare with
-
-
 @pytest.mark.parametrize("motion", ["kinematic", "dynamic"])
 def test_scan_and_clearance_follow_every_pose_change(motion):
     # scan() and clearance() share LIDAR origins cached per pose state: a set_poses() or an advance() must drop them
@@ -358,45 +293,3 @@ def test_scan_and_clearance_follow_every_pose_change(motion):
         assert torch.equal(sim.scan(), fresh.scan()) and torch.equal(sim.clearance(), fresh.clearance())
     finally:
         sim.close(), fresh.close()
-
-
-@pytest.mark.parametrize("work", ["scan", "simulator"])
-def test_torchrl_floor_replays_the_real_envs_outputs_and_episode_ends(work):
-    from tb3nav.envs.nav_env import TurtleBot3NavEnv
-    from tb3nav.recipes import bench_env
-
-    env = TurtleBot3NavEnv(stage="4", num_robots=4, beams=10, seed=0, max_steps=15)
-    try:
-        recorded_poses = []
-        advance = env.sim.advance
-
-        def recording_advance(*args):
-            advance(*args)
-            recorded_poses.append(env.sim.poses())
-
-        env.sim.advance = recording_advance
-        replay = bench_env._ReplayEnv(env, steps=40, work=work)
-        env.sim.advance = advance
-        dones = torch.stack([out["done"] for out in replay._step_outputs])
-        assert dones.any(dim=0).all(), "every robot ends an episode (a timeout at the latest) within 40 steps"
-        td = replay.reset()
-        for expected, pose in zip(replay._step_outputs, recorded_poses):
-            td["action"] = replay.action_spec.rand()
-            stepped, td = replay.step_and_maybe_reset(td)
-            assert (stepped["next"] == expected).all()
-            if work == "simulator":  # the replay drives the recorded trajectories; an episode's end resets to the start
-                ended = stepped["next", "done"].reshape(-1)
-                expected_pose = torch.where(ended[:, None], env._start_pose.expand(4, 3), pose)
-                assert torch.equal(env.sim.poses(), expected_pose)
-        check_env_specs(replay)
-    finally:
-        env.close()
-    with pytest.raises(ValueError, match="work: expected one of"):
-        bench_env._ReplayEnv(env, steps=1, work="physics")
-    jobs = bench_env.grid(quick=False, backends=["pybullet"])
-    floors = {(j[0].__name__, j[4], j[5]) for j in jobs if j[0].__name__.startswith("bench_torchrl_floor")}
-    names = ("bench_torchrl_floor", "bench_torchrl_floor_scan", "bench_torchrl_floor_sim")
-    assert floors == {(name, b, 32) for name in names for b in (10, 360)}
-    bench = bench_env.bench_torchrl_floor_scan if work == "scan" else bench_env.bench_torchrl_floor_sim
-    rec = bench("pybullet", "kinematic", "1", 10, 2, (0.02, 2, 0.5), {"ray_threads": 0, "repeats": 1})
-    assert rec["mode"] == bench_env._FLOOR_MODES[work] and rec["scan_ms"] > 0 and rec["robot_steps_per_s"] > 0

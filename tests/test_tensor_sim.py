@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
-from tb3nav.envs.simulator import beam_angles, gazebo_beam_angles, unicycle_step
+from tb3nav.envs.geometry import unicycle_step
+from tb3nav.envs.simulator import beam_angles, gazebo_beam_angles
 from tb3nav.envs.stages import Box, Cylinder, GoalRule, Stage, known_stages, load_stage, robot_facts
 from tb3nav.envs.tensor_sim import TensorSimulator
-from tb3nav.recipes.backend_agreement import exact_clearance, exact_ranges
+from exact_geometry import exact_clearance, exact_ranges
 
 F64 = torch.float64
 FACTS = robot_facts()
@@ -167,33 +167,6 @@ def test_scan_matches_float64_slab_reference_on_random_poses():
         assert float(err32[ref["edge_gap"] > 1e-5].max()) < 1e-3, f"stage {name} float32 grazing"
 
 
-@pytest.mark.parametrize("name,angles", [("2", gazebo_beam_angles()), ("6", beam_angles(10)[0])])
-def test_fused_kernel_matches_exact_geometry_and_the_matmul_kernel(name, angles):
-    """``scan_kernel="fused"`` (compiled; one compile per case): the float32 criteria of the matmul kernel against
-    exact geometry, on stage 2 (cylinders, 360 beams) and stage 6 (the most walls, 10 beams), in and around the
-    arena."""
-    stage = load_stage(name)
-    x0, x1, y0, y1 = stage.extent
-    u = torch.rand(96, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
-    poses = torch.stack([x0 - 1 + u[:, 0] * (x1 - x0 + 2), y0 - 1 + u[:, 1] * (y1 - y0 + 2), 6.3 * u[:, 2] - 3.15], -1)
-    fused, matmul = _sim(stage, poses, angles, scan_kernel="fused"), _sim(stage, poses, angles)
-    got = fused.scan()
-    assert got.dtype == torch.float32 and got.shape == (96, angles.numel())
-    ref = exact_ranges(stage, fused.poses(), angles)
-    err = (got.double() - ref["range"]).abs()
-    steep = (ref["edge_gap"] > 1e-5) & ~(ref["incidence_deg"] > 80)  # NaN (a miss) counts as steep
-    assert float(err[steep].max()) < 1e-5
-    assert float(err[ref["edge_gap"] > 1e-5].max()) < 1e-3
-    assert float((got - matmul.scan()).abs()[ref["edge_gap"] > 1e-7].max()) < 1e-5
-    # the clearance comes out of the same compiled call, cached for clearance(): the eager formula, to rounding
-    assert torch.allclose(fused.clearance(), matmul.clearance(), atol=1e-12, rtol=0)
-    fused.advance(torch.full((96,), 0.2), torch.full((96,), 0.5), 0.15)  # new poses, same compiled graph
-    matmul.set_poses(torch.arange(96), fused.poses())
-    clean = exact_ranges(stage, fused.poses(), angles)["edge_gap"] > 1e-7
-    assert float((fused.scan() - matmul.scan()).abs()[clean].max()) < 1e-5
-    assert torch.allclose(fused.clearance(), matmul.clearance(), atol=1e-12, rtol=0)
-
-
 def test_clearance_matches_analytic_distance():
     gen = torch.Generator().manual_seed(1)
     rot = Box("rot", (0.8, -0.6), (0.7, 0.2, 0.5), 0.9, 0.25)
@@ -256,19 +229,19 @@ def test_set_poses_subset_leaves_the_others_and_wraps_yaw():
     assert torch.equal(sim.poses()[mask], torch.zeros(2, 3, dtype=F64))
 
 
-def test_unicycle_step_gives_the_same_poses_on_numpy_and_torch():
-    # The PyBullet backend integrates numpy arrays, the tensor backend torch tensors: one expression, both kinds.
+def test_unicycle_step_wraps_yaw_and_takes_the_straight_branch_for_tiny_turns():
     gen = torch.Generator().manual_seed(3)
     poses = (torch.rand(256, 3, generator=gen, dtype=F64) - 0.5) * torch.tensor([4.0, 4.0, 2 * math.pi], dtype=F64)
     v = torch.rand(256, generator=gen, dtype=F64) * 0.22
     w = (torch.rand(256, generator=gen, dtype=F64) * 2 - 1) * 2.84
     w[:32] = 0.0  # the straight-line branch
     w[32:40] = 1e-12
-    expected = unicycle_step(poses, v, w, 0.15)
-    got = unicycle_step(poses.numpy(), v.numpy(), w.numpy(), 0.15)
-    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == (256, 3)
-    assert np.abs(got - expected.numpy()).max() < 1e-12
-    assert np.all(np.abs(got[:, 2]) <= math.pi)
+    got = unicycle_step(poses, v, w, 0.15)
+    assert got.dtype == F64 and got.shape == (256, 3)
+    assert bool((got[:, 2].abs() <= math.pi).all())
+    straight = poses[:32, :2] + 0.15 * v[:32, None] * torch.stack([poses[:32, 2].cos(), poses[:32, 2].sin()], -1)
+    assert float((got[:32, :2] - straight).abs().max()) < 1e-15
+    assert float((got[32:40, :2] - poses[32:40, :2]).norm(dim=-1).sub(0.15 * v[32:40]).abs().max()) < 1e-12
 
 
 def test_unicycle_motion_is_exact():
@@ -320,8 +293,8 @@ def test_range_min_test_is_skipped_only_where_no_surface_is_that_near(monkeypatc
                        6.28 * torch.rand(30, generator=gen, dtype=F64)], -1)
     poses = torch.cat([far[:15], torch.tensor([_pose_with_lidar_at(0.0, 0.0, 0.0)], dtype=F64), far[15:]])
     calls = []
-    real = tensor_sim._nearest_hits_impl
-    monkeypatch.setattr(tensor_sim, "_nearest_hits_impl",
+    real = tensor_sim._nearest_hits
+    monkeypatch.setattr(tensor_sim, "_nearest_hits",
                         lambda *a: calls.append(a[2] is not None) or real(*a))
     trimmed = _sim(_stage(thin), poses, chunk_elements=2000)
     got = trimmed.scan()
@@ -356,13 +329,12 @@ def test_device_handling(device):
         ({"ray_dtype": torch.float16}, "ray_dtype"),
         ({"device": "tpu9"}, "device"),
         ({"chunk_elements": 0}, "chunk_elements"),
-        ({"scan_kernel": "loop"}, "scan_kernel: 'loop' is not one of 'matmul', 'fused'"),
         ({"stage": "4"}, "stage"),
     ],
 )
 def test_bad_arguments_name_the_field(kwargs, field):
     args = {"stage": load_stage("4"), "num_robots": 2, "beam_angles": beam_angles(10)[0], **kwargs}
-    extra = {k: args.pop(k) for k in ("ray_dtype", "device", "chunk_elements", "scan_kernel") if k in args}
+    extra = {k: args.pop(k) for k in ("ray_dtype", "device", "chunk_elements") if k in args}
     with pytest.raises(ValueError, match=field):
         TensorSimulator(args["stage"], args["num_robots"], args["beam_angles"], **extra)
 
@@ -377,41 +349,3 @@ def test_bad_call_arguments_raise():
         sim.advance(torch.zeros(2), torch.zeros(3), 0.15)
     with pytest.raises(ValueError, match="duration"):
         sim.advance(torch.zeros(3), torch.zeros(3), 0.0)
-
-
-def test_fused_kernel_env_steps_like_the_matmul_kernel():
-    """The same seed and actions through the env with either kernel: the same rewards, flags and poses (the
-    clearance, which decides collisions, is the same float64 formula), and the same scans but for float32 rounding."""
-    from tb3nav.envs.nav_env import NavEnvConfig, TurtleBot3NavEnv
-
-    envs = [TurtleBot3NavEnv(NavEnvConfig(stage="6", num_robots=96, beams=10, backend="tensor", scan_kernel=kernel),
-                             seed=4) for kernel in ("fused", "matmul")]
-    tds = [env.reset() for env in envs]
-    unit = torch.rand(40, 96, 2, generator=torch.Generator().manual_seed(6))
-    actions = unit * torch.tensor([1.0, 2.0]) - torch.tensor([0.0, 1.0])  # over the whole action box
-    ends = 0
-    for action in actions:
-        steps = [env.step_and_maybe_reset(td.set("action", action.clone())) for env, td in zip(envs, tds)]
-        (out_f, tds[0]), (out_m, tds[1]) = steps
-        for key in ("reward", "terminated", "truncated", "done", "success", "collision", "timeout"):
-            assert torch.equal(out_f["next", key], out_m["next", key]), key
-        assert torch.equal(out_f["next", "goal"], out_m["next", "goal"])
-        lidar_gap = (out_f["next", "lidar"] - out_m["next", "lidar"]).abs()
-        assert float(lidar_gap.max()) < 1e-5  # noise is drawn from the same generator in the same order
-        ends += int(out_f["next", "done"].sum())
-    assert torch.equal(envs[0].poses(), envs[1].poses())
-    assert ends > 0  # partial resets happened on the way
-    for env in envs:
-        env.close()
-
-
-def test_bench_env_measures_both_kernels_in_the_same_run():
-    from tb3nav.recipes import bench_env
-
-    jobs = bench_env.grid(quick=False, backends=["tensor"])
-    matmul = {(j[3], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_single}
-    fused = {(j[3], j[4], j[5]) for j in jobs if j[0] is bench_env.bench_fused_scan}
-    assert fused == {(s, b, n) for s in ("4", "6") for b in (10, 360) for n in (1024, 4096)}
-    assert fused <= matmul  # each compiled record has its eager baseline in the same run
-    rec = bench_env.bench_single("tensor", "kinematic", "1", 10, 2, (0.02, 2, 0.5), {"ray_threads": 0, "repeats": 1})
-    assert rec["scan_kernel"] == "matmul" and rec["build_s"] >= 0 and rec["robot_steps_per_s"] > 0

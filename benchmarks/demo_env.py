@@ -1,6 +1,6 @@
 """Environment demo: one top-down PNG per stage and a short GIF of a random rollout.
 
-    python -m tb3nav.recipes.demo_env [--out results/demo] [--stage 4] [--steps 80] [--backend pybullet]
+    python -m benchmarks.demo_env [--out results/demo] [--stage 4] [--steps 80] [--backend pybullet]
 """
 
 from __future__ import annotations

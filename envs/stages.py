@@ -285,7 +285,7 @@ def task_facts() -> TaskFacts:
 @functools.lru_cache(maxsize=64)
 def _goal_table(rule: GoalRule, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``rule``'s points ``[P, 2]`` (``list``) or (xmin, ymin, x span, y span) per box ``[R, 4]``, built once: making a
-    tensor from the 45 points of stage 4 costs ~25 µs, more than the rest of a draw (measured)."""
+    tensor from the 45 points of stage 4 costs more than the rest of a draw."""
     if rule.kind == "list":
         return torch.tensor(rule.points, dtype=dtype, device=device)
     return torch.tensor([(x0, y0, x1 - x0, y1 - y0) for x0, x1, y0, y1 in rule.boxes], dtype=dtype, device=device)

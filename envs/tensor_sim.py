@@ -133,11 +133,9 @@ class TensorSimulator(NavSimulator):
     Example:
         >>> from tb3nav.envs.stages import load_stage
         >>> from tb3nav.envs.simulator import beam_angles
-        >>> sim = TensorSimulator(load_stage("4"), 64, beam_angles(360)[0])
-        >>> sim.set_poses(torch.arange(64), torch.zeros(64, 3, dtype=torch.float64))
-        >>> sim.advance(torch.full((64,), 0.2), torch.zeros(64), 0.15)
-        >>> sim.scan().shape
-        torch.Size([64, 360])
+        >>> sim = TensorSimulator(load_stage("4"), 4096, beam_angles(10)[0])  # all at the stage's start pose
+        >>> sim.advance(torch.full((4096,), 0.2), torch.linspace(-2.8, 2.8, 4096), 0.15)
+        >>> ranges, clearance = sim.scan(), sim.clearance()  # [4096, 10] float32, [4096] float64
     """
 
     def __init__(

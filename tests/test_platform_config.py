@@ -115,7 +115,7 @@ def test_config_hash_ignores_budget_and_logging_but_not_hyperparameters():
 
 
 def test_a_checkpoint_older_than_a_new_field_resumes_only_at_its_default():
-    """A field added to a schema after a checkpoint was written (here env.scan_kernel) is absent from its config: at
+    """A field added to a schema after a checkpoint was written (here env.beam_layout) is absent from its config: at
     its default the run resumes (that is what the older code did); at any other value, or with another change, not."""
     import copy
 
@@ -123,22 +123,22 @@ def test_a_checkpoint_older_than_a_new_field_resumes_only_at_its_default():
 
     now = OmegaConf.to_container(compose_config([], algo=LINEAR_STEERING_CFG), resolve=True)
     old = copy.deepcopy(now)
-    del old["env"]["scan_kernel"]
+    del old["env"]["beam_layout"]
     state = {"algo_name": now["algo"]["name"], "config_hash": config_hash(old), "config": old}
     defaults = schema_defaults(now["algo"]["name"])
-    assert defaults["env"]["scan_kernel"] == "matmul" and defaults["train"]["resume"] is True
+    assert defaults["env"]["beam_layout"] == "uniform" and defaults["train"]["resume"] is True
 
     def check(cfg, **kw):
         return check_compatible(state, algo_name=cfg["algo"]["name"], config_hash=config_hash(cfg), config=cfg,
                                 path="last.pt", **kw)
 
-    assert check(now, defaults=defaults) == ["env.scan_kernel"]
+    assert check(now, defaults=defaults) == ["env.beam_layout"]
     assert check(old, defaults=defaults) == []  # the same config: nothing to explain
-    with pytest.raises(CheckpointError, match="env.scan_kernel"):
+    with pytest.raises(CheckpointError, match="env.beam_layout"):
         check(now)  # without the schema defaults every difference counts
     fused = copy.deepcopy(now)
-    fused["env"]["scan_kernel"] = "fused"
-    with pytest.raises(CheckpointError, match=r"env.scan_kernel: '<absent>' vs 'fused'"):
+    fused["env"]["beam_layout"] = "paper"
+    with pytest.raises(CheckpointError, match=r"env.beam_layout: '<absent>' vs 'paper'"):
         check(fused, defaults=defaults)
     wider = copy.deepcopy(now)
     wider["env"]["beams"] = 360

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields, replace
-from typing import Any
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any, Mapping
 
 import numpy as np
 import torch
@@ -47,6 +47,10 @@ OBSERVATION_KEYS = ("lidar", "goal", "prev_action")
 INFO_KEYS = ("success", "collision", "timeout")
 #: Every ``[N, 1]`` bool flag of a step's output, in the column order of the env's outcome table.
 OUTCOME_COLUMNS = (*INFO_KEYS, "terminated", "truncated", "done")
+#: Config fields that do not change what the env computes, so a checkpoint loads across them.
+_STATE_FREE_FIELDS = ("device", "real_time", "ray_threads")
+#: The env's own tensors in a checkpoint (besides the config, the generator, the started flag and the simulator's).
+_STATE_TENSORS = {"goals": "_goals", "steps": "_steps", "prev_action": "_prev_action", "ranges": "_ranges"}
 
 _CHOICES: dict[str, tuple] = {
     "beams": (10, 360),
@@ -462,6 +466,37 @@ class TurtleBot3NavEnv(EnvBase):
             goal_radius=self.task.goal_radius,
             size=size,
         )
+
+    # ----------------------------------------------------------------------------------------------- checkpoints
+    def checkpoint_state(self) -> dict:
+        """Everything the env's future depends on, for ``torch.save``: the config, goals, step counters, previous
+        action, observed ranges, the started flag, the state of the generator every draw comes from (goals and
+        LIDAR noise) and the simulator's state (:meth:`NavSimulator.checkpoint_state`: poses; for dynamic PyBullet
+        the whole physics world, velocities, joint states, free walls and contact caches included).
+
+        A fresh env of the same config that loads it with :meth:`load_checkpoint_state` continues bitwise like this
+        one, given the same actions, on every backend and motion."""
+        return {"config": asdict(self.config), "started": self._started, "rng": self._rng.get_state(),
+                **{key: getattr(self, name).clone() for key, name in _STATE_TENSORS.items()},
+                "simulator": self.sim.checkpoint_state()}
+
+    def load_checkpoint_state(self, state: Mapping) -> None:
+        """Restore a :meth:`checkpoint_state` of an env of the same config (all fields but
+        ``device``, ``real_time`` and ``ray_threads``); ``ValueError`` naming the first field that differs."""
+        missing = [key for key in ("config", "started", "rng", "simulator", *_STATE_TENSORS) if key not in state]
+        if missing:
+            raise ValueError(f"env checkpoint: missing {missing}; expected what TurtleBot3NavEnv.checkpoint_state() "
+                             f"returns")
+        saved, here = state["config"], asdict(self.config)
+        for name, value in here.items():
+            if name not in _STATE_FREE_FIELDS and saved.get(name) != value:
+                raise ValueError(f"env.{name}: the checkpoint's env has {saved.get(name)!r}, this one {value!r}; "
+                                 f"build the env with the checkpoint's config")
+        for key, name in _STATE_TENSORS.items():
+            getattr(self, name).copy_(state[key])
+        self._started = bool(state["started"])
+        self._rng.set_state(state["rng"])
+        self.sim.load_checkpoint_state(state["simulator"])
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         sim = getattr(self, "sim", None)

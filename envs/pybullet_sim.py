@@ -46,6 +46,8 @@ import json
 import math
 import numbers
 import operator
+import os
+import tempfile
 from importlib import resources
 
 import numpy as np
@@ -409,6 +411,36 @@ class PyBulletSimulator(NavSimulator):
 
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
+
+    def checkpoint_state(self) -> dict:
+        """The poses; in dynamic mode also the whole physics world as Bullet serialises it (``saveBullet``: every
+        body's pose and velocity, joint states, and the contact points the solver warm-starts from, which
+        ``restoreState`` needs to continue deterministically). Kinematic mode moves no body between steps (a
+        robot's body is placed from its pose whenever :meth:`in_contact` needs it), so its poses are its state."""
+        state = {"poses": self._poses.clone(), "world": None}
+        if self.motion == "dynamic":
+            with tempfile.TemporaryDirectory(prefix="tb3nav_bullet_") as folder:
+                path = os.path.join(folder, "world.bullet")
+                p.saveBullet(path, physicsClientId=self._client)
+                with open(path, "rb") as file:
+                    state["world"] = file.read()
+        return state
+
+    def load_checkpoint_state(self, state: dict) -> None:
+        """Restore :meth:`checkpoint_state` (``restoreState`` of the saved world into this one, built alike)."""
+        poses = self._checked_state_poses(state)
+        if (state["world"] is None) != (self.motion == "kinematic"):
+            raise ValueError(f"env.motion: the checkpoint's simulator is "
+                             f"{'kinematic' if state['world'] is None else 'dynamic'}, this one {self.motion}")
+        if state["world"] is not None:
+            with tempfile.TemporaryDirectory(prefix="tb3nav_bullet_") as folder:
+                path = os.path.join(folder, "world.bullet")
+                with open(path, "wb") as file:
+                    file.write(state["world"])
+                p.restoreState(fileName=path, physicsClientId=self._client)
+        self._poses = poses
+        self._body_synced[:] = False
+        self._poses_changed()
 
     def _poses_changed(self) -> None:
         """Forget what was computed from the robots' poses (and, in dynamic mode, the free walls'): call after every

@@ -115,6 +115,23 @@ class NavSimulator(abc.ABC):
     def in_contact(self) -> torch.Tensor:
         """``[N]`` bool: the robot's collision shape touches or penetrates a wall or obstacle."""
 
+    @abc.abstractmethod
+    def checkpoint_state(self) -> dict:
+        """Everything this simulator's future depends on, as tensors, Python scalars and bytes (``torch.save``-able);
+        :meth:`load_checkpoint_state` of a simulator built alike restores it exactly."""
+
+    @abc.abstractmethod
+    def load_checkpoint_state(self, state: dict) -> None:
+        """Restore a :meth:`checkpoint_state` of a simulator of the same stage, robot count, beams and motion."""
+
+    def _checked_state_poses(self, state: dict) -> torch.Tensor:
+        """The ``[N, 3]`` float64 poses of a checkpoint state on :attr:`device`, or ``ValueError``."""
+        poses = torch.as_tensor(state["poses"])
+        if poses.shape != (self.num_robots, 3):
+            raise ValueError(f"env.num_robots: the checkpoint holds poses of shape {tuple(poses.shape)}, this simulator "
+                             f"has {self.num_robots} robots")
+        return poses.to(device=self.device, dtype=torch.float64).clone()
+
     def _checked_poses(self, ids, poses) -> tuple[torch.Tensor, torch.Tensor]:
         """``(ids [k] long, poses [k, 3] float64)`` on cpu for :meth:`set_poses`, or ``ValueError`` naming what is
         wrong (count mismatch, an id outside ``[0, N)``)."""

@@ -278,6 +278,13 @@ class TensorSimulator(NavSimulator):
     def poses(self) -> torch.Tensor:
         return self._poses.clone()
 
+    def checkpoint_state(self) -> dict:
+        return {"poses": self._poses.clone()}  # nothing else moves here
+
+    def load_checkpoint_state(self, state: dict) -> None:
+        self._poses = self._checked_state_poses(state)
+        self._clearance_cache = None
+
     def scan(self) -> torch.Tensor:
         return self._scan_rows(self._poses)
 

@@ -146,17 +146,14 @@ def clearance(ox: torch.Tensor, oy: torch.Tensor, box_groups, cylinders: torch.T
 def unicycle_step(poses: torch.Tensor, linear: torch.Tensor, angular: torch.Tensor, duration: float) -> torch.Tensor:
     """Exact integration of the unicycle ``x' = v cos θ, y' = v sin θ, θ' = ω`` over ``duration`` with constant
     (v, ω): new ``[N, 3]`` poses, yaw wrapped to (−π, π]. Every kinematic backend calls it, so they agree to
-    rounding."""
+    rounding.
+
+    The arc's chord runs along the mean heading ``θ + ω t / 2`` with length ``v t sinc(ω t / 2)``
+    (``2 v / ω sin(ω t / 2)``), which holds for ω = 0 too: no branch for straight lines."""
     x, y, th = poses.unbind(-1)
-    dth = angular * duration
-    th1 = th + dth
-    small = dth.abs() < 1e-9
-    safe_w = torch.where(small, 1.0, angular)
-    dx_arc = linear / safe_w * (torch.sin(th1) - torch.sin(th))
-    dy_arc = -linear / safe_w * (torch.cos(th1) - torch.cos(th))
-    mid = th + 0.5 * dth
-    dx_line = linear * duration * torch.cos(mid)
-    dy_line = linear * duration * torch.sin(mid)
-    x1 = x + torch.where(small, dx_line, dx_arc)
-    y1 = y + torch.where(small, dy_line, dy_arc)
-    return torch.stack([x1, y1, torch.atan2(torch.sin(th1), torch.cos(th1))], -1)
+    turn = angular * duration
+    mid = th + 0.5 * turn
+    chord = linear * duration * torch.sinc(turn * (0.5 / math.pi))  # torch.sinc(u) = sin(π u) / (π u)
+    th1 = th + turn
+    return torch.stack([x + chord * torch.cos(mid), y + chord * torch.sin(mid),
+                        torch.atan2(torch.sin(th1), torch.cos(th1))], -1)

@@ -312,7 +312,7 @@ class TurtleBot3NavEnv(EnvBase):
         ranges = clean.to(device=self.device, dtype=torch.float32)
         if cfg.lidar_noise and cfg.lidar_noise_std > 0:
             noise = torch.randn(tuple(ranges.shape), generator=self._rng, device=self.device)
-            ranges = ranges + torch.where(ranges >= self.robot.lidar_range_max, 0.0, noise * cfg.lidar_noise_std)
+            ranges = ranges + noise.mul_(cfg.lidar_noise_std).masked_fill_(ranges >= self.robot.lidar_range_max, 0.0)
         return self.observation.clip_ranges(ranges)
 
     def _pack(self, parts: tuple[torch.Tensor, ...], flags: torch.Tensor, reward: torch.Tensor | None = None):
@@ -402,8 +402,7 @@ class TurtleBot3NavEnv(EnvBase):
             hit = self.sim.clearance().to(self.device) < task.collision_distance
         else:
             hit = (self._ranges.amin(-1) < task.collision_distance) | self.sim.in_contact().to(self.device)
-        timeout = (self._steps >= self.max_steps).long() * 3
-        outcome = torch.where(success, 1, torch.where(hit, 2, timeout))
+        outcome = (self._steps >= self.max_steps).long().mul_(3).masked_fill_(hit, 2).masked_fill_(success, 1)
         parts = self.observation.parts(self._ranges, polar, action)
         return self._pack(parts, self._outcome_flags[outcome], reward=self._outcome_rewards[outcome])
 

@@ -81,8 +81,8 @@ class ObservationPipeline(nn.Module):
     def clip_ranges(self, ranges: torch.Tensor) -> torch.Tensor:
         """Ranges as the sensor reports them: float32, a non-finite reading read as ``range_max``, clipped to
         ``[range_min, range_max]``."""
-        ranges = ranges.to(torch.float32)
-        ranges = torch.where(torch.isfinite(ranges), ranges, torch.full_like(ranges, self.range_max))
+        ranges = torch.nan_to_num(ranges.to(torch.float32), nan=self.range_max, posinf=self.range_max,
+                                  neginf=self.range_max)
         return ranges.clamp(self.range_min, self.range_max)
 
     def parts(

@@ -235,6 +235,9 @@ class PyBulletSimulator(NavSimulator):
         )
         self._build_world()
         self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)
+        # rayTestBatch's C-contiguous float64 inputs, [N, B, 3], refilled by every scan
+        self._ray_from = torch.full((self.num_robots, self.beam_angles.numel(), 3), self._scan_z, dtype=torch.float64)
+        self._ray_to = self._ray_from.clone()
         self._body_synced = torch.zeros(self.num_robots, dtype=torch.bool)  # kinematic: robot body at the pose?
         self._clearance_cache: torch.Tensor | None = None
         self._origins: tuple[torch.Tensor, ...] | None = None
@@ -462,14 +465,14 @@ class PyBulletSimulator(NavSimulator):
         c, s = torch.cos(angle), torch.sin(angle)
         wx = (ox + self._offsets[:, 0])[:, None]
         wy = (oy + self._offsets[:, 1])[:, None]
-        z = torch.full((n, b), self._scan_z, dtype=torch.float64)
-        # rayTestBatch wants C-contiguous float64 arrays: [N * B, 3] from, to
-        ray_from = torch.stack([wx + self._range_min * c, wy + self._range_min * s, z], -1).reshape(n * b, 3).numpy()
-        ray_to = torch.stack([wx + self._range_max * c, wy + self._range_max * s, z], -1).reshape(n * b, 3).numpy()
-        fractions = self._cast(ray_from, ray_to)
+        ray_from, ray_to = self._ray_from, self._ray_to  # [N, B, 3]; z is the scan plane's, written once
+        torch.add(wx, c, alpha=self._range_min, out=ray_from[..., 0])
+        torch.add(wy, s, alpha=self._range_min, out=ray_from[..., 1])
+        torch.add(wx, c, alpha=self._range_max, out=ray_to[..., 0])
+        torch.add(wy, s, alpha=self._range_max, out=ray_to[..., 1])
+        fractions = torch.from_numpy(self._cast(ray_from.view(n * b, 3).numpy(), ray_to.view(n * b, 3).numpy()))
         # A miss has fraction 1.0, i.e. range_max.
-        ranges = self._range_min + torch.from_numpy(fractions) * (self._range_max - self._range_min)
-        return ranges.reshape(n, b).to(torch.float32)
+        return fractions.mul_(self._range_max - self._range_min).add_(self._range_min).view(n, b).to(torch.float32)
 
     def _cast(self, ray_from: np.ndarray, ray_to: np.ndarray) -> np.ndarray:
         """Hit fractions of every ray, in ``rayTestBatch`` calls of whole robots' scans."""

@@ -229,12 +229,12 @@ def test_set_poses_subset_leaves_the_others_and_wraps_yaw():
     assert torch.equal(sim.poses()[mask], torch.zeros(2, 3, dtype=F64))
 
 
-def test_unicycle_step_wraps_yaw_and_takes_the_straight_branch_for_tiny_turns():
+def test_unicycle_step_wraps_yaw_and_drives_straight_lines_exactly():
     gen = torch.Generator().manual_seed(3)
     poses = (torch.rand(256, 3, generator=gen, dtype=F64) - 0.5) * torch.tensor([4.0, 4.0, 2 * math.pi], dtype=F64)
     v = torch.rand(256, generator=gen, dtype=F64) * 0.22
     w = (torch.rand(256, generator=gen, dtype=F64) * 2 - 1) * 2.84
-    w[:32] = 0.0  # the straight-line branch
+    w[:32] = 0.0  # straight lines
     w[32:40] = 1e-12
     got = unicycle_step(poses, v, w, 0.15)
     assert got.dtype == F64 and got.shape == (256, 3)

@@ -88,10 +88,11 @@ def _git(*args: str, cwd: Path = ROOT) -> str:
 
 
 def code_commit(tree: Path = ROOT) -> str | None:
-    """``tree``'s commit, ``+dirty`` with uncommitted changes to tracked files; None outside a git checkout."""
+    """``tree``'s commit, ``+dirty`` with uncommitted changes to tracked code (results/, which this run rewrites,
+    does not count); None outside a git checkout."""
     try:
         commit = _git("rev-parse", "--short", "HEAD", cwd=tree)
-        dirty = _git("status", "--porcelain", "--untracked-files=no", cwd=tree)
+        dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!results", cwd=tree)
     except (OSError, subprocess.CalledProcessError):
         return None
     return f"{commit}+dirty" if dirty else commit

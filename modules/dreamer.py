@@ -50,7 +50,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer, Unbounded
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TensorDictPrimer, Transform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RSSMStateEstimatorV3
@@ -65,6 +65,7 @@ from torchrl.objectives import (
 from torchrl.objectives.dreamer_v3 import categorical_kl_terms, symlog
 from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
+from tb3nav.modules.replay import RewardCentredSliceSampler
 from tb3nav.modules.world_model import (
     WorldModelSizes,
     build_actor,
@@ -234,62 +235,13 @@ class SequenceReplayBuffer(TensorDictReplayBuffer):
     """A ``TensorDictReplayBuffer`` that keeps only ``keys`` of each extended batch and marks no stream end.
 
     ``extend`` takes the loop's ``[N, T]`` collector batches (robots x time); the storage must be
-    ``LazyTensorStorage(..., ndim=2)`` with ``dim_extend=1``, so each robot is one column.
-
-    ``reward_fraction`` > 0 replaces that share of each sample's ``seq_len`` slices (rounded down, at least one when
-    any is possible) by slices that hold a stored transition with a positive ``("next", "reward")``, at a uniformly
-    random place in the slice. Why: the navigation task's only positive reward is the +100 goal, and early in
-    training it is rare (12 of 15,040 stored transitions in one 360-beam run, 0.8 per 16 x 64 batch), so the reward
-    head learns to predict ~0 and imagination carries no goal signal (results/dreamerv3/variants/README.md). Like
-    prioritised replay this biases what the world model sees; 0 keeps DreamerV3's uniform slices.
+    ``LazyTensorStorage(..., ndim=2)`` with ``dim_extend=1``, so each robot is one column. Slices come from the
+    sampler (:meth:`DreamerV3.make_replay_buffer`: a :class:`~tb3nav.modules.replay.RewardCentredSliceSampler`).
     """
 
-    def __init__(self, *, keys: list[NestedKey], seq_len: int | None = None, reward_fraction: float = 0.0,
-                 **kwargs):
+    def __init__(self, *, keys: list[NestedKey], **kwargs):
         super().__init__(**kwargs)
         self._stored_keys = list(keys)
-        if reward_fraction and not seq_len:
-            raise ValueError("reward_fraction needs seq_len (the slice length of every sample)")
-        self._seq_len, self._reward_fraction = seq_len, float(reward_fraction)
-
-    def sample(self, *args, **kwargs):
-        batch = super().sample(*args, **kwargs)
-        if self._reward_fraction <= 0:
-            return batch
-        t = self._seq_len
-        slices = batch.reshape(-1, t)
-        rewarded = self._rewarded_slices(max(1, int(self._reward_fraction * slices.shape[0])))
-        if rewarded is None:
-            return batch
-        k = rewarded.shape[0]
-        keys = [key for key in self._stored_keys if key in slices.keys(True)]
-        mixed = torch.cat([rewarded.select(*keys), slices[k:].select(*keys)])
-        return mixed.reshape(-1)
-
-    def _rewarded_slices(self, count: int) -> TensorDictBase | None:
-        """``count`` slices ``[count, seq_len]`` around random positive-reward transitions, or None if none fits."""
-        storage, t = self._storage, self._seq_len
-        if not storage.initialized:
-            return None
-        data = storage._storage  # LazyTensorStorage(ndim=2): [capacity rows (time), robots]
-        filled = int(storage._len_along_dim0)  # rows written so far (at most the capacity)
-        if filled < t:
-            return None
-        reward = data.get(("next", "reward"))[:filled, ..., 0]  # [rows, robots]
-        cursor = int(self._writer._cursor) % data.shape[0]  # the next row to be written
-        times, robots = (reward > 0).nonzero(as_tuple=True)
-        if times.numel() == 0:
-            return None
-        pick = torch.randint(times.numel(), (count,))
-        start = times[pick] - torch.randint(t, (count,))
-        start = start.clamp(0, filled - t)
-        if filled == data.shape[0]:  # a full ring: a slice must not run across the write cursor (old | new data)
-            ok = ~((start < cursor) & (start + t > cursor))
-            start, pick = start[ok], pick[ok]
-            if start.numel() == 0:
-                return None
-        steps = start[:, None] + torch.arange(t)
-        return data[steps, robots[pick][:, None].expand_as(steps)]
 
     def extend(self, data: TensorDictBase, *args, **kwargs):
         if data.ndim != 2:
@@ -528,12 +480,11 @@ class DreamerV3(Algorithm):
         return SequenceReplayBuffer(
             keys=stored_keys(cfg.observation_key),
             storage=LazyTensorStorage(cfg.replay_capacity, ndim=2),
-            sampler=SliceSampler(slice_len=cfg.seq_len, end_key=STREAM_END_KEY, traj_key=None, init_key=None,
-                                 strict_length=True),
+            sampler=RewardCentredSliceSampler(slice_len=cfg.seq_len, reward_fraction=cfg.reward_replay_fraction,
+                                              end_key=STREAM_END_KEY, traj_key=None, init_key=None,
+                                              strict_length=True),
             dim_extend=1,
             batch_size=cfg.batch_size * cfg.seq_len,
-            seq_len=cfg.seq_len,
-            reward_fraction=cfg.reward_replay_fraction,
         )
 
     # ------------------------------------------------------------------------------------------------ learning

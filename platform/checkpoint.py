@@ -15,16 +15,14 @@ Writes go to ``<name>.tmp`` then ``os.replace``, so a run killed mid-write leave
 
 from __future__ import annotations
 
-import copy
 import os
 import random
-from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from torchrl.data import ReplayBuffer
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -35,6 +33,8 @@ __all__ = [
     "capture_rng",
     "restore_rng",
     "env_generators",
+    "replay_buffer_state",
+    "load_replay_buffer_state",
 ]
 
 CHECKPOINT_FORMAT = "tb3nav-checkpoint-v1"
@@ -188,57 +188,37 @@ def restore_rng(state: Mapping[str, Any], env: Any = None) -> None:
             gen.set_state(state["env"][name])
 
 
-def compact_buffer_state(state: dict) -> dict:
-    """A replay buffer's ``state_dict()`` with its storage cut to the rows written so far.
+def replay_buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:
+    """What :func:`load_replay_buffer_state` needs to restore ``buffer`` exactly, through TorchRL's public API: the
+    storage rows written so far, the write count, and the writer's and the sampler's own state dicts.
 
-    TorchRL's ``LazyTensorStorage`` allocates its whole capacity at the first write and its ``state_dict`` holds all
-    of it (a 200k-transition DreamerV3 buffer at 360 beams is ~0.6 GB of mostly zeros after 20k env steps). Rows past
-    the writer's count were never written, so dropping them loses nothing; :func:`expand_buffer_state` restores the
-    shape before ``load_state_dict``.
+    Only the written rows are kept: ``LazyTensorStorage`` allocates its whole capacity at the first write, and
+    ``ReplayBuffer.state_dict`` would save all of it (mostly zeros early in a run). Sampling uses the global torch
+    RNG, which the checkpoint captures separately.
     """
-    storage = state.get("_storage", {})
-    data, writer = storage.get("_storage"), state.get("_writer", {})
-    if data is None or "_write_count" not in writer:
-        return state
-    capacity = _leading(data)
-    rows = min(int(writer["_write_count"]), capacity)
-    out = dict(state)
-    kept = _map_tensors(data, lambda t: t[:rows].clone())
-    out["_storage"] = {**storage, "_storage": kept, "_capacity_rows": capacity}
-    return out
+    storage = buffer.storage
+    rows = storage[:].clone() if len(storage) else None  # a clone: a view would save the whole capacity
+    return {"rows": rows, "write_count": int(buffer.write_count), "writer": buffer.writer.state_dict(),
+            "sampler": buffer.sampler.state_dict()}
 
 
-def expand_buffer_state(state: dict) -> dict:
-    """Undo :func:`compact_buffer_state` (zero rows appended up to the saved capacity); other states pass through."""
-    storage = state.get("_storage", {})
-    if "_capacity_rows" not in storage:
-        return state
-    capacity = int(storage["_capacity_rows"])
+def load_replay_buffer_state(buffer: ReplayBuffer, state: Mapping[str, Any]) -> None:
+    """Restore :func:`replay_buffer_state` into ``buffer`` (a fresh buffer built like the saved one).
 
-    def pad(t):
-        if t.shape[0] >= capacity:
-            return t
-        zeros = torch.zeros_like(t[:1]).expand(capacity - t.shape[0], *t.shape[1:])
-        return torch.cat([t, zeros.clone()], 0)
-
-    out = dict(state)
-    out["_storage"] = {k: v for k, v in storage.items() if k != "_capacity_rows"}
-    out["_storage"]["_storage"] = _map_tensors(storage["_storage"], pad)
-    return out
-
-
-def _leading(data) -> int:
-    if isinstance(data, (torch.Tensor, TensorDictBase)):
-        return int(data.shape[0])
-    return _leading(next(iter(data.values())))
-
-
-def _map_tensors(data, fn):
-    """``fn`` on every tensor (a TensorDict as a whole: its batch size is what the storage indexes)."""
-    if isinstance(data, (torch.Tensor, TensorDictBase)):
-        return fn(data)
-    out = OrderedDict((k, _map_tensors(v, fn)) for k, v in data.items())
-    metadata = getattr(data, "_metadata", None)  # a TensorDict state dict keeps its batch sizes there
-    if metadata is not None:
-        out._metadata = copy.deepcopy(metadata)
-    return out
+    The rows go back to their own places, written in the order that ends with the row written last, so the
+    storage's last write position (which TorchRL's ``SliceSampler`` treats as a stream boundary in a full ring) is
+    where it was.
+    """
+    expected = {"rows", "write_count", "writer", "sampler"}
+    if not isinstance(state, Mapping) or set(state) != expected:
+        found = sorted(state) if isinstance(state, Mapping) else type(state).__name__
+        raise ValueError(f"a replay buffer state holds {sorted(expected)}; got {found}")
+    buffer.empty()
+    rows = state["rows"]
+    if rows is not None:
+        n = rows.shape[0]
+        last = (int(state["write_count"]) - 1) % n  # the round-robin writer's last row
+        order = (torch.arange(n) + last + 1) % n
+        buffer.storage.set(order, rows[order])
+    buffer.writer.load_state_dict(state["writer"])
+    buffer.sampler.load_state_dict(state["sampler"])

@@ -56,9 +56,9 @@ from tb3nav.platform.checkpoint import (
     atomic_torch_save,
     capture_rng,
     check_compatible,
-    compact_buffer_state,
-    expand_buffer_state,
     load_checkpoint,
+    load_replay_buffer_state,
+    replay_buffer_state,
     restore_rng,
     CHECKPOINT_FORMAT,
 )
@@ -283,7 +283,7 @@ def _save_checkpoint(run: Run, state: LoopState, name: str = "last.pt") -> None:
     if name == "last.pt" and run.cfg.train.checkpoint_replay_buffer:
         # The buffer first: a kill between the two writes leaves a buffer newer than last.pt, which resume
         # detects through the step recorded next to it.
-        buffer_state = compact_buffer_state(run.replay_buffer.state_dict())
+        buffer_state = replay_buffer_state(run.replay_buffer)
         atomic_torch_save({"env_steps": state.env_steps, "state": buffer_state}, run.run_dir / "replay_buffer.pt")
     atomic_torch_save(_checkpoint_state(run, state), run.run_dir / name)
 
@@ -322,7 +322,7 @@ def _resume(run: Run) -> LoopState | None:
                 f"{str(buffer_path)!r} is at env step {saved['env_steps']}, last.pt at {state.env_steps}"
             )
         try:
-            run.replay_buffer.load_state_dict(expand_buffer_state(saved["state"]))
+            load_replay_buffer_state(run.replay_buffer, saved["state"])
         except Exception as error:
             raise CheckpointError(f"{str(buffer_path)!r} does not fit this run's replay buffer: {error}") from error
     else:

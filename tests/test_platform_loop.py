@@ -185,38 +185,3 @@ def test_a_run_stopped_at_its_budget_before_the_final_evaluation_still_gets_it(t
     (tmp_path / "eval" / "step000000512.json").unlink()
     _run(tmp_path, linear_cfg, "train.total_env_steps=300")
     assert json.loads((tmp_path / "eval.json").read_text())["env_steps"] == 512
-
-
-def test_buffer_checkpoint_keeps_only_written_rows_and_round_trips():
-    """compact_buffer_state drops the never-written rows of a lazily allocated storage; expand_buffer_state brings
-    the shape back, and the reloaded buffer holds and samples exactly what the original did."""
-    from tensordict import TensorDict
-    from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-
-    from tb3nav.platform.checkpoint import compact_buffer_state, expand_buffer_state
-
-    def make():
-        return TensorDictReplayBuffer(
-            storage=LazyTensorStorage(1000, ndim=2),
-            sampler=SliceSampler(slice_len=4, end_key=("next", "done"), traj_key=None, strict_length=True),
-            dim_extend=1, batch_size=8)
-
-    original = make()
-    data = TensorDict({"obs": torch.randn(4, 10, 3), ("next", "done"): torch.zeros(4, 10, 1, dtype=torch.bool)},
-                      [4, 10])
-    original.extend(data)
-    state = compact_buffer_state(original.state_dict())
-    assert state["_storage"]["_storage"]["obs"].shape == (10, 4, 3)  # 10 written rows of the 250 allocated
-    assert original.state_dict()["_storage"]["_storage"]["obs"].shape == (250, 4, 3)  # the live buffer untouched
-    restored = make()
-    restored.load_state_dict(expand_buffer_state(state))
-    assert len(restored) == len(original) == 40
-    torch.manual_seed(3)
-    a = original.sample()
-    torch.manual_seed(3)
-    b = restored.sample()
-    assert torch.equal(a["obs"], b["obs"])
-    more = TensorDict({"obs": torch.randn(4, 3, 3), ("next", "done"): torch.zeros(4, 3, 1, dtype=torch.bool)}, [4, 3])
-    original.extend(more)
-    restored.extend(more)
-    assert torch.equal(original[:]["obs"], restored[:]["obs"])

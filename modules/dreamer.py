@@ -32,10 +32,8 @@ preset, against the study's 4,163,089 / 4,521,839 for 10 / 360 beams:
     total     4,131,345    4,490,095   -31,744 (-0.76 % / -0.70 %)
 
 The beam-dependent part matches the study exactly: 4,521,839 - 4,163,089 = 358,750 = 350 x 512 (encoder input
-weights) + 350 x 513 (decoder output weights and biases). The 31,744 parameters we lack are therefore in the
-beam-independent networks (latent model, heads, actor, critic), whose breakdown the study does not give; plausible
-sources are implementation details such as norm layers with biases, an extra bias/scale per projection, or a
-different block-GRU input layout. The gap is 0.7 %, far inside the 10 % tolerance.
+weights) + 350 x 513 (decoder output weights and biases). The 31,744 parameters we lack (0.7 %) are in the
+beam-independent networks (latent model, heads, actor, critic), whose breakdown the study does not give.
 """
 
 from __future__ import annotations
@@ -52,7 +50,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TensorDictPrimer, Transform
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import RSSMStateEstimatorV3
 from torchrl.objectives import (
     DreamerV3ActorLoss,
@@ -65,6 +63,7 @@ from torchrl.objectives import (
 from torchrl.objectives.dreamer_v3 import categorical_kl_terms, symlog
 from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
+from tb3nav.modules.policies import FixedExplorationPolicy
 from tb3nav.modules.replay import RewardCentredSliceSampler
 from tb3nav.modules.world_model import (
     WorldModelSizes,
@@ -254,20 +253,6 @@ class SequenceReplayBuffer(TensorDictReplayBuffer):
         return super().extend(data, *args, **kwargs)
 
 
-class _ExplorationPolicy(TensorDictModuleBase):
-    """Runs ``policy`` under a fixed exploration type, whatever the global mode (a compiled learner step can leave
-    tensordict's global exploration type at DETERMINISTIC: shared/notes/performance.md)."""
-
-    def __init__(self, policy: TensorDictModuleBase, exploration_type: ExplorationType):
-        super().__init__()
-        self.policy, self.exploration_type = policy, exploration_type
-        self.in_keys, self.out_keys = policy.in_keys, policy.out_keys
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with set_exploration_type(self.exploration_type):
-            return self.policy(tensordict)
-
-
 def _carry(state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor):
     return state, belief, action
 
@@ -276,11 +261,10 @@ class PartWeightedModelLoss(DreamerV3ModelLoss):
     """TorchRL's :class:`DreamerV3ModelLoss` plus extra reconstruction weight on named parts of the observation.
 
     DreamerV3 sums the squared symlog error over every observed value, so a part's share of the decoder loss is its
-    width times its variance. In the navigation task the 360-beam scan (scaled to [0, 1], variance ~2e-3 per beam in
-    symlog space) outweighs the two goal values, and with the KL already under its free bits the latent had no
-    reason to keep the goal: ``tb3nav-probe`` measured a goal-angle R^2 of 0.03 (lidar 0.51, KL 0.71 nats) after
-    1,220 updates of ``dreamerv3_small`` at 360 beams, against 0.72 at 10 beams. ``part_weights`` maps a name to
-    ``(slice of the observation, weight)``; each adds ``loss_model_reco_<name>`` = weight x the per-step sum of that
+    width times its variance. In the navigation task the 360-beam scan (scaled to [0, 1]) outweighs the two goal
+    values, and once the KL is under its free bits the latent has no reason to keep the goal (``tb3nav-probe``
+    measures this: the R^2 of each part's reconstruction). ``part_weights`` maps a name to ``(slice of the
+    observation, weight)``; each adds ``loss_model_reco_<name>`` = weight x the per-step sum of that
     part's squared symlog error, averaged over batch and time like ``loss_model_reco``. Everything else is the parent.
     """
 
@@ -325,34 +309,64 @@ class DreamerV3(Algorithm):
         if cfg.cudagraph and self.device.type != "cuda":
             raise ValueError(f"algo.cudagraph=true needs a CUDA device, got device={self.device}")
         self.obs_dim, self.action_dim, self.num_robots = int(obs_dim), int(action_spec.shape[-1]), int(num_robots)
-        self.sizes = sizes = cfg.sizes()
+        self.sizes = cfg.sizes()
         self.updates_per_env_step = cfg.train_ratio / (cfg.batch_size * cfg.seq_len)
         self.prefill_steps = max(int(cfg.prefill_steps), self.num_robots * cfg.seq_len)
         self.num_updates = 0
 
+        self._build_networks(action_spec)
+        self.loss = self._build_losses(self._part_weights(observation_slices))
+        self.target_updater = SoftUpdate(self.value_loss, tau=cfg.slow_critic_tau)
+        self.optimizer = self._build_optimizer()
+        self.stepper = DreamerV3OptimizationStepper(
+            self.loss,
+            self.optimizer,
+            self.target_updater,
+            compile_train_step=cfg.compile_train_step,
+            cudagraph=cfg.cudagraph,
+            rssm_scan_unroll=cfg.rssm_scan_unroll if cfg.compile_train_step else None,
+            mixed_precision=cfg.mixed_precision,
+        )
+        self._needs_warmup = bool(cfg.compile_train_step or cfg.cudagraph)
+        policy = self._acting_policy()
+        self._collect_policy = FixedExplorationPolicy(policy, ExplorationType.RANDOM)
+        self._eval_policy = FixedExplorationPolicy(policy, ExplorationType.DETERMINISTIC)
+
+    # ------------------------------------------------------------------------------------------------ builders
+    def _build_networks(self, action_spec: Bounded) -> None:
+        """World model parts, the imagination env over them, the actor and the critic, on ``self.device``."""
+        cfg, sizes = self.cfg, self.sizes
         with torch.device(self.device):
-            self.parts = parts = build_world_model(obs_dim, self.action_dim, sizes, observation_key=cfg.observation_key)
+            self.parts = build_world_model(self.obs_dim, self.action_dim, sizes, observation_key=cfg.observation_key)
             action_spec = action_spec.clone().to(self.device)
-            self.imagination_env = build_imagination_env(parts, sizes, action_spec, device=self.device)
-            self.continuation = build_continuation_model(parts)
+            self.imagination_env = build_imagination_env(self.parts, sizes, action_spec, device=self.device)
+            self.continuation = build_continuation_model(self.parts)
             self.actor = build_actor(sizes, action_spec, depth=cfg.actor_layers, num_cells=cfg.actor_units,
                                      min_std=cfg.policy_min_std, max_std=cfg.policy_max_std)
             self.critic = build_critic(sizes, depth=cfg.critic_layers, num_cells=cfg.critic_units)
 
+    def _part_weights(self, observation_slices: Mapping[str, slice] | None) -> dict[str, tuple[slice, float]]:
+        """``cfg.reco_part_weights`` as (slice of the observation, weight), named parts checked against the env's."""
         part_weights = {}
-        for part, weight in dict(cfg.reco_part_weights).items():
+        for part, weight in dict(self.cfg.reco_part_weights).items():
             if not observation_slices or part not in observation_slices:
                 known = ", ".join(map(repr, observation_slices or {})) or "none (the env has no observation_slices)"
                 raise ValueError(f"algo.reco_part_weights: {part!r} is not a part of the observation; known: {known}")
             part_weights[part] = (observation_slices[part], weight)
+        return part_weights
+
+    def _build_losses(self, part_weights: Mapping[str, tuple[slice, float]]) -> DreamerV3Loss:
+        """TorchRL's world-model, actor and value losses, combined with the replay value loss (Hafner et al. 2023,
+        sec. 3 and appendix); sets ``model_loss``, ``actor_loss`` and ``value_loss``."""
+        cfg = self.cfg
         self.model_loss = PartWeightedModelLoss(
-            parts.world_model,
+            self.parts.world_model,
             part_weights=part_weights,
             lambda_kl=1.0,
             lambda_reco=cfg.lambda_reco,
             lambda_reward=cfg.lambda_reward,
             lambda_continue=cfg.lambda_continue,
-            kl_mode="separate",
+            kl_mode="separate",  # KL balancing: dynamics and representation terms with their own weights
             lambda_dynamic=cfg.lambda_dynamic,
             lambda_representation=cfg.lambda_representation,
             unimix=cfg.unimix,
@@ -391,7 +405,7 @@ class DreamerV3(Algorithm):
             actor_loss=self.actor_loss,
             slow_critic_regularization=cfg.slow_critic_regularization,
         )
-        self.loss = DreamerV3Loss(
+        loss = DreamerV3Loss(
             self.model_loss,
             self.actor_loss,
             self.value_loss,
@@ -399,40 +413,24 @@ class DreamerV3(Algorithm):
             continuation_horizon=1.0 / (1.0 - cfg.discount),
             lmbda=cfg.lmbda,
         )
-        self.loss.to(self.device)  # the losses' two-hot bins and return statistics
-        self.target_updater = SoftUpdate(self.value_loss, tau=cfg.slow_critic_tau)
+        return loss.to(self.device)  # the losses' two-hot bins and return statistics
 
-        model_params = list(parts.world_model.parameters())
-        actor_params = list(self.actor.parameters())
-        critic_params = self._critic_parameters()
-        grouped = {id(p) for p in model_params + actor_params + critic_params}
-        owned = {id(p) for p in self.loss.parameters()}
-        if len(grouped) != len(model_params) + len(actor_params) + len(critic_params) or grouped != owned:
+    def _build_optimizer(self) -> DreamerV3Optimizer:
+        """One LaProp + AGC optimiser with three parameter groups (model, actor, critic) that partition the loss's
+        parameters exactly once."""
+        cfg = self.cfg
+        groups = {"model": list(self.parts.world_model.parameters()), "actor": list(self.actor.parameters()),
+                  "critic": self._critic_parameters()}
+        grouped = [id(p) for params in groups.values() for p in params]
+        if len(set(grouped)) != len(grouped) or set(grouped) != {id(p) for p in self.loss.parameters()}:
             raise RuntimeError("DreamerV3 parameter groups must partition the loss parameters exactly once")
-        self.optimizer = DreamerV3Optimizer(
-            [
-                {"params": model_params, "lr": cfg.model_lr},
-                {"params": actor_params, "lr": cfg.actor_lr},
-                {"params": critic_params, "lr": cfg.critic_lr},
-            ],
+        learning_rates = {"model": cfg.model_lr, "actor": cfg.actor_lr, "critic": cfg.critic_lr}
+        return DreamerV3Optimizer(
+            [{"params": params, "lr": learning_rates[name]} for name, params in groups.items()],
             agc=cfg.agc,
             eps=cfg.optimizer_eps,
             warmup_steps=cfg.lr_warmup_steps,
         )
-        self.stepper = DreamerV3OptimizationStepper(
-            self.loss,
-            self.optimizer,
-            self.target_updater,
-            compile_train_step=cfg.compile_train_step,
-            cudagraph=cfg.cudagraph,
-            rssm_scan_unroll=cfg.rssm_scan_unroll if cfg.compile_train_step else None,
-            mixed_precision=cfg.mixed_precision,
-        )
-        self._needs_warmup = bool(cfg.compile_train_step or cfg.cudagraph)
-
-        policy = self._acting_policy()
-        self._collect_policy = _ExplorationPolicy(policy, ExplorationType.RANDOM)
-        self._eval_policy = _ExplorationPolicy(policy, ExplorationType.DETERMINISTIC)
 
     def _critic_parameters(self) -> list[torch.nn.Parameter]:
         # After convert_to_functional the online critic's weights live in value_loss.value_model_params (with the

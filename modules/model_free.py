@@ -62,7 +62,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.envs import InitTracker, Transform
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
@@ -74,6 +74,7 @@ from tb3nav.modules.networks import (
     q_critic,
     tanh_normal_actor,
 )
+from tb3nav.modules.policies import FixedExplorationPolicy
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.config import AlgoConfig, register_algo_schema
 
@@ -284,21 +285,6 @@ class TransitionReplayBuffer(TensorDictReplayBuffer):
         return super().extend(flat, *args, **kwargs)
 
 
-class _DeterministicPolicy(TensorDictModuleBase):
-    """Runs ``policy`` under ``ExplorationType.DETERMINISTIC`` whatever the caller's context (SAC: ``tanh(loc)``
-    scaled to the bounds; exploration modules: no noise)."""
-
-    def __init__(self, policy: TensorDictModuleBase):
-        super().__init__()
-        self.policy = policy
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return self.policy(tensordict)
-
-
 def _trainable(params) -> list[torch.Tensor]:
     """The parameters of a loss module's ``*_params`` TensorDict (it also holds buffers, e.g. TanhModule bounds)."""
     return [p for p in params.values(include_nested=True, leaves_only=True) if p.requires_grad]
@@ -339,10 +325,13 @@ def _env_dims(env) -> tuple[int, Any]:
 
 
 class _ModelFreeAlgorithm(Algorithm):
-    """What SAC and TD3/DDPG share: the replay buffer, evaluation policy, checkpointing and parameter counts.
+    """What SAC and TD3/DDPG share: the actor-critic setup, the replay buffer, the evaluation policy, checkpointing
+    and parameter counts.
 
-    Subclasses set ``self.cfg``, ``self.loss`` (a TorchRL LossModule), ``self.target_updater``,
-    ``self.optimizers`` (name -> Adam), ``self.actor`` and implement ``update`` / ``collect_policy``.
+    The setup builds, in this order, the actor (:meth:`_build_actor`), ``cfg.num_critics`` Q networks, the TorchRL
+    loss (:meth:`_build_loss`) with a TD(0) value estimator, the Polyak target updater and one Adam per part
+    (``actor``, ``critic``). Subclasses say only what differs: those two builders, ``update`` and
+    ``collect_policy``.
     """
 
     cfg: SACConfig | TD3Config
@@ -358,6 +347,25 @@ class _ModelFreeAlgorithm(Algorithm):
         self.prefill_steps = int(cfg.prefill_steps)
         self.updates_per_env_step = float(cfg.updates_per_env_step)
         self.num_updates = 0
+        self.actor = self._build_actor()
+        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
+        self.loss = self._build_loss(_critic_argument(critics))
+        # One-step TD targets, bootstrapping on ("next", "terminated") only (a timeout is truncated, not terminal).
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        _restore_single_critic_init(self.loss, critics)
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        self.optimizers: dict[str, torch.optim.Optimizer] = {
+            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
+            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
+        }
+        self._eval_policy = FixedExplorationPolicy(self.actor, ExplorationType.DETERMINISTIC)
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        raise NotImplementedError
+
+    def _build_loss(self, critic) -> Any:
+        """The TorchRL LossModule over ``self.actor`` and ``critic`` (a module, or a list of independent ones)."""
+        raise NotImplementedError
 
     def make_replay_buffer(self) -> ReplayBuffer:
         return TransitionReplayBuffer(
@@ -367,9 +375,7 @@ class _ModelFreeAlgorithm(Algorithm):
 
     @property
     def eval_policy(self) -> TensorDictModuleBase:
-        if getattr(self, "_eval_policy", None) is None:
-            self._eval_policy = _DeterministicPolicy(self.actor)  # shares the actor's parameters
-        return self._eval_policy
+        return self._eval_policy  # SAC: tanh(loc) mapped to the bounds; TD3/DDPG: the actor without noise
 
     def _exploration_state(self) -> dict[str, Any]:
         return {}
@@ -470,30 +476,28 @@ class SAC(_ModelFreeAlgorithm):
 
     def __init__(self, cfg: SACConfig, observation_dim: int, action_spec, device) -> None:
         super().__init__(cfg, observation_dim, action_spec, device)
-        self.actor = tanh_normal_actor(
-            observation_dim, self.action_spec, cfg.actor_hidden, cfg.actor_scale_lb, self.device
-        )
-        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
-        self.loss = SACLoss(
+        if not cfg.fixed_alpha:
+            self.optimizers["alpha"] = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr)
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        cfg = self.cfg
+        return tanh_normal_actor(self.observation_dim, self.action_spec, cfg.actor_hidden, cfg.actor_scale_lb,
+                                 self.device)
+
+    def _build_loss(self, critic) -> SACLoss:
+        cfg = self.cfg
+        return SACLoss(
             actor_network=self.actor,
-            qvalue_network=_critic_argument(critics),
+            qvalue_network=critic,
             num_qvalue_nets=cfg.num_critics,
             loss_function=cfg.loss_function,
             alpha_init=cfg.alpha_init,
             fixed_alpha=cfg.fixed_alpha,
+            # "auto": -|A| (Haarnoja et al. 2018b, sec. 5).
             target_entropy="auto" if cfg.target_entropy is None else float(cfg.target_entropy),
             action_spec=self.action_spec,
             delay_qvalue=True,
         )
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
-        _restore_single_critic_init(self.loss, critics)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.optimizers = {
-            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
-        }
-        if not cfg.fixed_alpha:
-            self.optimizers["alpha"] = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr)
 
     @property
     def collect_policy(self) -> TensorDictModuleBase:
@@ -547,29 +551,26 @@ class TD3(_ModelFreeAlgorithm):
 
     def __init__(self, cfg: TD3Config, observation_dim: int, action_spec, device) -> None:
         super().__init__(cfg, observation_dim, action_spec, device)
-        self.actor = deterministic_actor(observation_dim, self.action_spec, cfg.actor_hidden, self.device)
-        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
-        self.loss = TD3Loss(
+        self.exploration = self._make_exploration(cfg.exploration)
+        self._collect_policy = TensorDictSequential(self.actor, self.exploration)
+        self.last_actor_loss = float("nan")
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        return deterministic_actor(self.observation_dim, self.action_spec, self.cfg.actor_hidden, self.device)
+
+    def _build_loss(self, critic) -> TD3Loss:
+        cfg = self.cfg
+        return TD3Loss(
             actor_network=self.actor,
-            qvalue_network=_critic_argument(critics),
+            qvalue_network=critic,
             num_qvalue_nets=cfg.num_critics,
             action_spec=self.action_spec,
-            policy_noise=cfg.policy_noise,
+            policy_noise=cfg.policy_noise,  # target-policy smoothing (Fujimoto et al. 2018, sec. 5.3)
             noise_clip=cfg.noise_clip,
             loss_function=cfg.loss_function,
             delay_actor=True,
             delay_qvalue=True,
         )
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
-        _restore_single_critic_init(self.loss, critics)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.optimizers = {
-            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
-        }
-        self.exploration = self._make_exploration(cfg.exploration)
-        self._collect_policy = TensorDictSequential(self.actor, self.exploration)
-        self.last_actor_loss = float("nan")
 
     def _make_exploration(self, exp: ExplorationConfig) -> TensorDictModuleBase:
         if exp.kind == "gaussian":

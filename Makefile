@@ -31,7 +31,7 @@ bench-env: $(STAMP)
 
 ## Learner speed (updates/s, replayed transitions/s) -> results/bench_learner.json
 bench-learner: $(STAMP)
-	$(PY) -m tb3nav.recipes.bench_learner $(ARGS)
+	$(PY) benchmarks/bench_learner.py $(ARGS)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json
 agreement: $(STAMP)

@@ -1,6 +1,6 @@
 """Learner benchmark: updates/s and replayed transitions/s of each algorithm's ``update()``, written as JSON.
 
-    python -m tb3nav.recipes.bench_learner [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
+    python benchmarks/bench_learner.py [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
                                            [--threads 2] [--min-time 10] [--out results/bench_learner.json]
 
 Each record builds the algorithm exactly as ``tb3nav-train`` does (same Hydra config, shapes from the env's specs),
@@ -19,11 +19,15 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-from hydra import compose, initialize_config_module
+# Before torch loads libgomp, as the recipes do (tb3nav/recipes/__init__.py says why): idle OpenMP threads sleep
+# instead of spinning, so a benchmark beside other processes does not wait on descheduled spinning threads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from tb3nav.platform.config import apply_algo_preset, register_configs, resolve_callable
-from tb3nav.platform.loop import finish_env_stack, make_env_stack
+import torch  # noqa: E402
+from hydra import compose, initialize_config_module  # noqa: E402
+
+from tb3nav.platform.config import apply_algo_preset, register_configs, resolve_callable  # noqa: E402
+from tb3nav.platform.loop import finish_env_stack, make_env_stack  # noqa: E402
 
 
 def bench_one(
@@ -96,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
                                num_robots=args.num_robots, preset=args.preset)
             print(json.dumps(record))
             records.append(record)
-    # omp_wait_policy: libgomp's policy as torch loaded it (the recipes set PASSIVE since 2026-12-18: recipes/__init__.py)
+    # omp_wait_policy: libgomp's policy as torch loaded it (PASSIVE unless the caller set another)
     meta = {"torch": torch.__version__, "python": platform.python_version(), "cpu_count": os.cpu_count(),
             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
             "timestamp": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}

@@ -318,15 +318,11 @@ class DreamerV3(Algorithm):
         self.loss = self._build_losses(self._part_weights(observation_slices))
         self.target_updater = SoftUpdate(self.value_loss, tau=cfg.slow_critic_tau)
         self.optimizer = self._build_optimizer()
+        # Eager by default; compile_train_step / cudagraph are TorchRL's own options of the stepper.
         self.stepper = DreamerV3OptimizationStepper(
-            self.loss,
-            self.optimizer,
-            self.target_updater,
-            compile_train_step=cfg.compile_train_step,
-            cudagraph=cfg.cudagraph,
-            rssm_scan_unroll=cfg.rssm_scan_unroll if cfg.compile_train_step else None,
-            mixed_precision=cfg.mixed_precision,
-        )
+            self.loss, self.optimizer, self.target_updater, compile_train_step=cfg.compile_train_step,
+            cudagraph=cfg.cudagraph, rssm_scan_unroll=cfg.rssm_scan_unroll if cfg.compile_train_step else None,
+            mixed_precision=cfg.mixed_precision)
         self._needs_warmup = bool(cfg.compile_train_step or cfg.cudagraph)
         policy = self._acting_policy()
         self._collect_policy = FixedExplorationPolicy(policy, ExplorationType.RANDOM)

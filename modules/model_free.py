@@ -367,6 +367,12 @@ class _ModelFreeAlgorithm(Algorithm):
         """The TorchRL LossModule over ``self.actor`` and ``critic`` (a module, or a list of independent ones)."""
         raise NotImplementedError
 
+    def _loss_arguments(self, critic) -> dict[str, Any]:
+        """The arguments SACLoss and TD3Loss share: networks, critic count and regression loss, action bounds, and
+        target critics (updated by ``target_updater``)."""
+        return {"actor_network": self.actor, "qvalue_network": critic, "num_qvalue_nets": self.cfg.num_critics,
+                "loss_function": self.cfg.loss_function, "action_spec": self.action_spec, "delay_qvalue": True}
+
     def make_replay_buffer(self) -> ReplayBuffer:
         return TransitionReplayBuffer(
             storage=LazyTensorStorage(self.cfg.replay_size, device=self.device),
@@ -487,16 +493,11 @@ class SAC(_ModelFreeAlgorithm):
     def _build_loss(self, critic) -> SACLoss:
         cfg = self.cfg
         return SACLoss(
-            actor_network=self.actor,
-            qvalue_network=critic,
-            num_qvalue_nets=cfg.num_critics,
-            loss_function=cfg.loss_function,
+            **self._loss_arguments(critic),
             alpha_init=cfg.alpha_init,
             fixed_alpha=cfg.fixed_alpha,
             # "auto": -|A| (Haarnoja et al. 2018b, sec. 5).
             target_entropy="auto" if cfg.target_entropy is None else float(cfg.target_entropy),
-            action_spec=self.action_spec,
-            delay_qvalue=True,
         )
 
     @property
@@ -561,15 +562,10 @@ class TD3(_ModelFreeAlgorithm):
     def _build_loss(self, critic) -> TD3Loss:
         cfg = self.cfg
         return TD3Loss(
-            actor_network=self.actor,
-            qvalue_network=critic,
-            num_qvalue_nets=cfg.num_critics,
-            action_spec=self.action_spec,
+            **self._loss_arguments(critic),
             policy_noise=cfg.policy_noise,  # target-policy smoothing (Fujimoto et al. 2018, sec. 5.3)
             noise_clip=cfg.noise_clip,
-            loss_function=cfg.loss_function,
-            delay_actor=True,
-            delay_qvalue=True,
+            delay_actor=True,  # the target actor of TD3 and DDPG
         )
 
     def _make_exploration(self, exp: ExplorationConfig) -> TensorDictModuleBase:

@@ -290,6 +290,12 @@ def _trainable(params) -> list[torch.Tensor]:
     return [p for p in params.values(include_nested=True, leaves_only=True) if p.requires_grad]
 
 
+def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam (Kingma & Ba 2015) with PyTorch's fused kernel: the update of the per-tensor loop in one kernel per step
+    (equal to it within float rounding, which tests/test_model_free.py checks)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 def _numel(params) -> int:
     return sum(p.numel() for p in _trainable(params))
 
@@ -355,8 +361,8 @@ class _ModelFreeAlgorithm(Algorithm):
         _restore_single_critic_init(self.loss, critics)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
         self.optimizers: dict[str, torch.optim.Optimizer] = {
-            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
+            "actor": _adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
+            "critic": _adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
         }
         self._eval_policy = FixedExplorationPolicy(self.actor, ExplorationType.DETERMINISTIC)
 
@@ -483,7 +489,7 @@ class SAC(_ModelFreeAlgorithm):
     def __init__(self, cfg: SACConfig, observation_dim: int, action_spec, device) -> None:
         super().__init__(cfg, observation_dim, action_spec, device)
         if not cfg.fixed_alpha:
-            self.optimizers["alpha"] = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr)
+            self.optimizers["alpha"] = _adam([self.loss.log_alpha], lr=cfg.alpha_lr)
 
     def _build_actor(self) -> TensorDictModuleBase:
         cfg = self.cfg
@@ -522,14 +528,10 @@ class SAC(_ModelFreeAlgorithm):
             self.optimizers["alpha"].step()
         self.target_updater.step()
         self.num_updates += 1
-        return {
-            "loss_actor": losses["loss_actor"].item(),
-            "loss_qvalue": losses["loss_qvalue"].item(),
-            "loss_alpha": losses["loss_alpha"].item(),
-            "alpha": losses["alpha"].item(),
-            "entropy": losses["entropy"].item(),
-            "td_error": batch.get("td_error").mean().item(),
-        }
+        # Detached 0-d tensors, not floats: no host-device sync per metric per update (the loop averages them).
+        metrics = {key: losses[key].detach() for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")}
+        metrics["td_error"] = batch.get("td_error").mean()
+        return metrics
 
 
 # ----------------------------------------------------------------------------------------------- TD3 / DDPG
@@ -618,7 +620,7 @@ class TD3(_ModelFreeAlgorithm):
         self.exploration.load_state_dict(state)
 
     def _extra_state(self) -> dict[str, Any]:
-        return {"last_actor_loss": self.last_actor_loss}
+        return {"last_actor_loss": float(self.last_actor_loss)}
 
     def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         self.last_actor_loss = float(state.get("last_actor_loss", float("nan")))
@@ -638,13 +640,13 @@ class TD3(_ModelFreeAlgorithm):
             loss_actor.backward()
             self.optimizers["actor"].step()
             self.target_updater.step()
-            self.last_actor_loss = loss_actor.item()
+            self.last_actor_loss = loss_actor.detach()
         self.num_updates += 1
         return {
-            "loss_qvalue": loss_qvalue.item(),
+            "loss_qvalue": loss_qvalue.detach(),
             "loss_actor": self.last_actor_loss,
-            "q_value": info["pred_value"].mean().item(),
-            "target_value": info["target_value"].mean().item(),
+            "q_value": info["pred_value"].detach().mean(),
+            "target_value": info["target_value"].detach().mean(),
             "actor_updated": float(actor_updated),
         }
 

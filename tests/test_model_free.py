@@ -447,3 +447,26 @@ def test_learns_one_step_bandit(name):
     assert all(torch.isfinite(torch.tensor(v)) for v in metrics.values()), metrics
     assert initial > 0.25
     assert error() < 0.03, (initial, error())
+
+
+@pytest.mark.parametrize("name", ALGOS)
+def test_fused_adam_updates_equal_the_plain_adam_loop(name):
+    """Same math: the updates (fused Adam, metrics as detached tensors) give the losses, gradients and weights of
+    PyTorch's per-tensor Adam loop on the same batches and seed, within 1e-5 relative."""
+    fast, plain = build(name, seed=0), build(name, seed=0)
+    for key, opt in plain.optimizers.items():
+        group = opt.param_groups[0]
+        plain.optimizers[key] = torch.optim.Adam(group["params"], lr=group["lr"], foreach=False, fused=False)
+    assert all(opt.defaults["fused"] for opt in fast.optimizers.values())
+    for i in range(6):
+        torch.manual_seed(i)
+        m_fast = fast.update(random_batch(seed=i))
+        torch.manual_seed(i)
+        m_plain = plain.update(random_batch(seed=i))
+        assert m_fast.keys() == m_plain.keys()
+        for key, value in m_plain.items():
+            assert float(m_fast[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6, nan_ok=True), key
+        for a, b in zip(fast.loss.parameters(), plain.loss.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            if b.grad is not None:
+                torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)

@@ -360,13 +360,14 @@ class _ModelFreeAlgorithm(Algorithm):
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
         _restore_single_critic_init(self.loss, critics)
         self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.optimizers: dict[str, torch.optim.Optimizer] = {
+        self.optimizers = {
             "actor": _adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
             "critic": _adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
         }
         self._eval_policy = FixedExplorationPolicy(self.actor, ExplorationType.DETERMINISTIC)
 
     def _build_actor(self) -> TensorDictModuleBase:
+        """The policy network: reads ``"observation"``, writes ``"action"`` within the action spec's bounds."""
         raise NotImplementedError
 
     def _build_loss(self, critic) -> Any:

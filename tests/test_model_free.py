@@ -444,7 +444,7 @@ def test_learns_one_step_bandit(name):
         td = env.reset()
         if len(rb) >= 64:
             metrics = algo.update(rb.sample())
-    assert all(torch.isfinite(torch.tensor(v)) for v in metrics.values()), metrics
+    assert all(torch.isfinite(torch.as_tensor(v)) for v in metrics.values()), metrics
     assert initial > 0.25
     assert error() < 0.03, (initial, error())
 

@@ -31,7 +31,7 @@ bench-env: $(STAMP)
 
 ## Learner speed (updates/s, replayed transitions/s) -> results/bench_learner.json
 bench-learner: $(STAMP)
-	$(PY) -m tb3nav.recipes.bench_learner $(ARGS)
+	$(PY) -m benchmarks.bench_learner $(ARGS)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json
 agreement: $(STAMP)

@@ -62,7 +62,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 from torchrl.envs import InitTracker, Transform
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
@@ -74,6 +74,7 @@ from tb3nav.modules.networks import (
     q_critic,
     tanh_normal_actor,
 )
+from tb3nav.modules.policies import FixedExplorationPolicy
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.config import AlgoConfig, register_algo_schema
 
@@ -284,24 +285,15 @@ class TransitionReplayBuffer(TensorDictReplayBuffer):
         return super().extend(flat, *args, **kwargs)
 
 
-class _DeterministicPolicy(TensorDictModuleBase):
-    """Runs ``policy`` under ``ExplorationType.DETERMINISTIC`` whatever the caller's context (SAC: ``tanh(loc)``
-    scaled to the bounds; exploration modules: no noise)."""
-
-    def __init__(self, policy: TensorDictModuleBase):
-        super().__init__()
-        self.policy = policy
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return self.policy(tensordict)
-
-
 def _trainable(params) -> list[torch.Tensor]:
     """The parameters of a loss module's ``*_params`` TensorDict (it also holds buffers, e.g. TanhModule bounds)."""
     return [p for p in params.values(include_nested=True, leaves_only=True) if p.requires_grad]
+
+
+def _adam(params: list[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """Adam (Kingma & Ba 2015) with PyTorch's fused kernel: the update of the per-tensor loop in one kernel per step
+    (equal to it within float rounding, which tests/test_model_free.py checks)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 def _numel(params) -> int:
@@ -339,10 +331,13 @@ def _env_dims(env) -> tuple[int, Any]:
 
 
 class _ModelFreeAlgorithm(Algorithm):
-    """What SAC and TD3/DDPG share: the replay buffer, evaluation policy, checkpointing and parameter counts.
+    """What SAC and TD3/DDPG share: the actor-critic setup, the replay buffer, the evaluation policy, checkpointing
+    and parameter counts.
 
-    Subclasses set ``self.cfg``, ``self.loss`` (a TorchRL LossModule), ``self.target_updater``,
-    ``self.optimizers`` (name -> Adam), ``self.actor`` and implement ``update`` / ``collect_policy``.
+    The setup builds, in this order, the actor (:meth:`_build_actor`), ``cfg.num_critics`` Q networks, the TorchRL
+    loss (:meth:`_build_loss`) with a TD(0) value estimator, the Polyak target updater and one Adam per part
+    (``actor``, ``critic``). Subclasses say only what differs: those two builders, ``update`` and
+    ``collect_policy``.
     """
 
     cfg: SACConfig | TD3Config
@@ -358,6 +353,32 @@ class _ModelFreeAlgorithm(Algorithm):
         self.prefill_steps = int(cfg.prefill_steps)
         self.updates_per_env_step = float(cfg.updates_per_env_step)
         self.num_updates = 0
+        self.actor = self._build_actor()
+        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
+        self.loss = self._build_loss(_critic_argument(critics))
+        # One-step TD targets, bootstrapping on ("next", "terminated") only (a timeout is truncated, not terminal).
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+        _restore_single_critic_init(self.loss, critics)
+        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
+        self.optimizers = {
+            "actor": _adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
+            "critic": _adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
+        }
+        self._eval_policy = FixedExplorationPolicy(self.actor, ExplorationType.DETERMINISTIC)
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        """The policy network: reads ``"observation"``, writes ``"action"`` within the action spec's bounds."""
+        raise NotImplementedError
+
+    def _build_loss(self, critic) -> Any:
+        """The TorchRL LossModule over ``self.actor`` and ``critic`` (a module, or a list of independent ones)."""
+        raise NotImplementedError
+
+    def _loss_arguments(self, critic) -> dict[str, Any]:
+        """The arguments SACLoss and TD3Loss share: networks, critic count and regression loss, action bounds, and
+        target critics (updated by ``target_updater``)."""
+        return {"actor_network": self.actor, "qvalue_network": critic, "num_qvalue_nets": self.cfg.num_critics,
+                "loss_function": self.cfg.loss_function, "action_spec": self.action_spec, "delay_qvalue": True}
 
     def make_replay_buffer(self) -> ReplayBuffer:
         return TransitionReplayBuffer(
@@ -367,9 +388,7 @@ class _ModelFreeAlgorithm(Algorithm):
 
     @property
     def eval_policy(self) -> TensorDictModuleBase:
-        if getattr(self, "_eval_policy", None) is None:
-            self._eval_policy = _DeterministicPolicy(self.actor)  # shares the actor's parameters
-        return self._eval_policy
+        return self._eval_policy  # SAC: tanh(loc) mapped to the bounds; TD3/DDPG: the actor without noise
 
     def _exploration_state(self) -> dict[str, Any]:
         return {}
@@ -470,30 +489,23 @@ class SAC(_ModelFreeAlgorithm):
 
     def __init__(self, cfg: SACConfig, observation_dim: int, action_spec, device) -> None:
         super().__init__(cfg, observation_dim, action_spec, device)
-        self.actor = tanh_normal_actor(
-            observation_dim, self.action_spec, cfg.actor_hidden, cfg.actor_scale_lb, self.device
-        )
-        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
-        self.loss = SACLoss(
-            actor_network=self.actor,
-            qvalue_network=_critic_argument(critics),
-            num_qvalue_nets=cfg.num_critics,
-            loss_function=cfg.loss_function,
+        if not cfg.fixed_alpha:
+            self.optimizers["alpha"] = _adam([self.loss.log_alpha], lr=cfg.alpha_lr)
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        cfg = self.cfg
+        return tanh_normal_actor(self.observation_dim, self.action_spec, cfg.actor_hidden, cfg.actor_scale_lb,
+                                 self.device)
+
+    def _build_loss(self, critic) -> SACLoss:
+        cfg = self.cfg
+        return SACLoss(
+            **self._loss_arguments(critic),
             alpha_init=cfg.alpha_init,
             fixed_alpha=cfg.fixed_alpha,
+            # "auto": -|A| (Haarnoja et al. 2018b, sec. 5).
             target_entropy="auto" if cfg.target_entropy is None else float(cfg.target_entropy),
-            action_spec=self.action_spec,
-            delay_qvalue=True,
         )
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
-        _restore_single_critic_init(self.loss, critics)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.optimizers = {
-            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
-        }
-        if not cfg.fixed_alpha:
-            self.optimizers["alpha"] = torch.optim.Adam([self.loss.log_alpha], lr=cfg.alpha_lr)
 
     @property
     def collect_policy(self) -> TensorDictModuleBase:
@@ -517,14 +529,10 @@ class SAC(_ModelFreeAlgorithm):
             self.optimizers["alpha"].step()
         self.target_updater.step()
         self.num_updates += 1
-        return {
-            "loss_actor": losses["loss_actor"].item(),
-            "loss_qvalue": losses["loss_qvalue"].item(),
-            "loss_alpha": losses["loss_alpha"].item(),
-            "alpha": losses["alpha"].item(),
-            "entropy": losses["entropy"].item(),
-            "td_error": batch.get("td_error").mean().item(),
-        }
+        # Detached 0-d tensors, not floats: no host-device sync per metric per update (the loop averages them).
+        metrics = {key: losses[key].detach() for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")}
+        metrics["td_error"] = batch.get("td_error").mean()
+        return metrics
 
 
 # ----------------------------------------------------------------------------------------------- TD3 / DDPG
@@ -547,29 +555,21 @@ class TD3(_ModelFreeAlgorithm):
 
     def __init__(self, cfg: TD3Config, observation_dim: int, action_spec, device) -> None:
         super().__init__(cfg, observation_dim, action_spec, device)
-        self.actor = deterministic_actor(observation_dim, self.action_spec, cfg.actor_hidden, self.device)
-        critics = _make_critics(cfg, observation_dim, self.action_dim, self.device)
-        self.loss = TD3Loss(
-            actor_network=self.actor,
-            qvalue_network=_critic_argument(critics),
-            num_qvalue_nets=cfg.num_critics,
-            action_spec=self.action_spec,
-            policy_noise=cfg.policy_noise,
-            noise_clip=cfg.noise_clip,
-            loss_function=cfg.loss_function,
-            delay_actor=True,
-            delay_qvalue=True,
-        )
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
-        _restore_single_critic_init(self.loss, critics)
-        self.target_updater = SoftUpdate(self.loss, tau=cfg.tau)
-        self.optimizers = {
-            "actor": torch.optim.Adam(_trainable(self.loss.actor_network_params), lr=cfg.actor_lr),
-            "critic": torch.optim.Adam(_trainable(self.loss.qvalue_network_params), lr=cfg.critic_lr),
-        }
         self.exploration = self._make_exploration(cfg.exploration)
         self._collect_policy = TensorDictSequential(self.actor, self.exploration)
         self.last_actor_loss = float("nan")
+
+    def _build_actor(self) -> TensorDictModuleBase:
+        return deterministic_actor(self.observation_dim, self.action_spec, self.cfg.actor_hidden, self.device)
+
+    def _build_loss(self, critic) -> TD3Loss:
+        cfg = self.cfg
+        return TD3Loss(
+            **self._loss_arguments(critic),
+            policy_noise=cfg.policy_noise,  # target-policy smoothing (Fujimoto et al. 2018, sec. 5.3)
+            noise_clip=cfg.noise_clip,
+            delay_actor=True,  # the target actor of TD3 and DDPG
+        )
 
     def _make_exploration(self, exp: ExplorationConfig) -> TensorDictModuleBase:
         if exp.kind == "gaussian":
@@ -621,7 +621,7 @@ class TD3(_ModelFreeAlgorithm):
         self.exploration.load_state_dict(state)
 
     def _extra_state(self) -> dict[str, Any]:
-        return {"last_actor_loss": self.last_actor_loss}
+        return {"last_actor_loss": float(self.last_actor_loss)}
 
     def _load_extra_state(self, state: Mapping[str, Any]) -> None:
         self.last_actor_loss = float(state.get("last_actor_loss", float("nan")))
@@ -641,13 +641,13 @@ class TD3(_ModelFreeAlgorithm):
             loss_actor.backward()
             self.optimizers["actor"].step()
             self.target_updater.step()
-            self.last_actor_loss = loss_actor.item()
+            self.last_actor_loss = loss_actor.detach()
         self.num_updates += 1
         return {
-            "loss_qvalue": loss_qvalue.item(),
+            "loss_qvalue": loss_qvalue.detach(),
             "loss_actor": self.last_actor_loss,
-            "q_value": info["pred_value"].mean().item(),
-            "target_value": info["target_value"].mean().item(),
+            "q_value": info["pred_value"].detach().mean(),
+            "target_value": info["target_value"].detach().mean(),
             "actor_updated": float(actor_updated),
         }
 

@@ -2,9 +2,26 @@
 # no log file.
 defaults:
   - report_schema
+  - study: paper
   - override hydra/job_logging: stdout
   - override hydra/hydra_logging: none
   - _self_
+
+# The benchmark records docs/benchmarks.md shows (each file: a list of flat records; missing files are listed as
+# not measured). `columns`: those shown when present; empty: every scalar field that varies between records.
+benchmarks:
+  - file: bench_env.json
+    title: Env throughput
+    command: make bench-env
+    columns: [backend, motion, stage, beams, robots, processes, mode, scan_kernel, robot_steps_per_s, scan_ms,
+              motion_ms, load_avg_1min, code_commit, timestamp]
+  - file: bench_learner.json
+    title: Learner speed
+    command: make bench-learner
+    columns: [algo, preset, beams, device, threads, s_per_update, updates_per_s, replayed_transitions_per_s,
+              trainable_parameters, load_average_1min, timestamp]
+  - file: bench_policy.json
+    title: Policy latency
 
 hydra:
   run:

@@ -1,0 +1,84 @@
+"""The report recipe: table files, figures, generated docs pages and the README region, from a synthetic tree."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from test_platform_report import write_run
+from tb3nav.recipes.report import (
+    README_END,
+    README_START,
+    BenchmarkTable,
+    records_markdown,
+    report,
+    rewrite_region,
+)
+
+README = f"# title\n\nintro\n\n{README_START}\nold table\n{README_END}\n\n## after\n"
+
+
+def report_config(tmp_path: Path, *overrides: str):
+    with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
+        return compose(config_name="report", overrides=[
+            f"results_root={tmp_path / 'results'}", f"docs_dir={tmp_path / 'docs'}",
+            f"readme={tmp_path / 'README.md'}", "resamples=500", *overrides])
+
+
+def test_rewrite_region_is_idempotent_and_keeps_the_rest():
+    once = rewrite_region(README, "| a | b |")
+    assert once == rewrite_region(once, "| a | b |")
+    assert "old table" not in once and once.startswith("# title\n\nintro\n\n") and once.endswith("## after\n")
+    assert once.count(README_START) == 1 and once.count(README_END) == 1
+
+
+def test_report_writes_every_output_from_a_results_tree(tmp_path):
+    (tmp_path / "README.md").write_text(README)
+    for seed in range(3):
+        write_run(tmp_path / "results", "dreamerv3_small", 1, 360, seed, [(5000, 0.5), (10000, 1.0)])
+    write_run(tmp_path / "results", "td3", 4, 10, 0, [(5000, 0.2), (10000, 0.4)])
+    (tmp_path / "results" / "bench_learner.json").write_text(json.dumps([{"algo": "sac", "updates_per_s": 60.5}]))
+    cfg = report_config(tmp_path)
+    cells = report(cfg)
+    table = json.loads((tmp_path / "results" / "study" / "table.json").read_text())
+    assert len(table) == len(cells) == 48 and sum(c["seeds"] > 0 for c in table) == 2
+    dreamer = next(c for c in table if c["algo"] == "DreamerV3" and c["beams"] == 360 and c["stage"] == 1)
+    assert dreamer["seeds"] == 3 and dreamer["success_mean"] == 1.0 and dreamer["stale"] is True
+    assert dreamer["study_success"] == 1.0 and dreamer["preset"] == "dreamerv3_small"
+    for name in ("table.csv", "table.md", "curves-beams10.png", "curves-beams360.png"):
+        assert (tmp_path / "results" / "study" / name).is_file(), name
+    assert (tmp_path / "results" / "study" / "curves-beams360.png").read_bytes()[:4] == b"\x89PNG"
+    results_md = (tmp_path / "docs" / "results.md").read_text()
+    assert "100 [100, 100] n=3 · 100 †" in results_md and "curves-beams360.png" in results_md
+    benchmarks = (tmp_path / "docs" / "benchmarks.md").read_text()
+    assert "| sac | 60.5 |" in benchmarks and "Not measured yet (`make bench-env`)" in benchmarks
+    readme = (tmp_path / "README.md").read_text()
+    assert "old table" not in readme and "| DreamerV3 (best evaluation) |" in readme
+    report(cfg)
+    assert (tmp_path / "README.md").read_text() == readme  # the same tree gives the same README
+
+
+def test_report_refuses_a_readme_without_markers_and_writes_nothing(tmp_path):
+    (tmp_path / "README.md").write_text("# no markers\n")
+    write_run(tmp_path / "results", "sac", 1, 10, 0, [(5000, 1.0)])
+    with pytest.raises(ValueError, match="readme: .* has no <!-- results:start -->"):
+        report(report_config(tmp_path))
+    assert not (tmp_path / "results" / "study").exists() and not (tmp_path / "docs").exists()
+
+
+@pytest.mark.parametrize("content, expected", [
+    (None, "Not measured yet (`make x`)."),
+    ("{not json", "is not valid JSON"),
+    ('"a string"', "holds no records"),
+    ('{"records": [{"n": 1, "rate": 2.5}, {"n": 2, "rate": 3.5}]}', "| 2 | 3.5 |"),
+    ('{"n": 1, "nested": {"a": 1}}', "| 1 |"),
+])
+def test_benchmark_pages_tolerate_missing_and_other_shapes(tmp_path, content, expected):
+    path = tmp_path / "bench.json"
+    if content is not None:
+        path.write_text(content)
+    assert expected in records_markdown(path, BenchmarkTable(file="bench.json", title="x", command="make x",
+                                                             columns=["n", "rate"]))

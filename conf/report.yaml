@@ -20,6 +20,12 @@ benchmarks:
     command: make bench-learner
     columns: [algo, preset, beams, device, threads, s_per_update, updates_per_s, replayed_transitions_per_s,
               trainable_parameters, load_average_1min, timestamp]
+  - file: backend_agreement.json
+    title: Tensor against PyBullet LIDAR (360 beams, random free poses, noise off)
+    command: make agreement
+    columns: [stage, rays, pybullet_vs_tensor.max_m, pybullet_vs_tensor.p99_9_m, pybullet_vs_tensor.head_on_max_m,
+              pybullet_vs_tensor.edge_rays, pybullet_vs_tensor.miss_mismatches, tensor_vs_exact.max_m,
+              pybullet_vs_exact.max_m]
   - file: bench_policy.json
     title: Policy latency
 

@@ -194,7 +194,8 @@ def stale_note(cells: Sequence[Cell]) -> str:
 
 
 CELL_TEXT_KEY = ("Each cell: our mean success (%) over seeds, its 95 % bootstrap interval over seeds (from two "
-                 "seeds on), the number of seeds, and after `·` the study's figure.")
+                 "seeds on), the number of seeds, and after `·` the study's figure. The mean column: ours over the "
+                 "stages that have runs, the study's over the same stages.")
 
 
 # ------------------------------------------------------------------------------------------------ outputs
@@ -285,13 +286,27 @@ def benchmarks_markdown(root: Path, tables: Sequence[BenchmarkTable]) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def _records(data: Any) -> list[dict[str, Any]] | None:
-    """The list of flat records a benchmark file holds: a list of dicts, or one dict's first list of dicts."""
-    if isinstance(data, list) and all(isinstance(r, dict) for r in data):
-        return data
+def _flat(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dicts as dotted keys (``pybullet_vs_tensor.max_m``)."""
+    out: dict[str, Any] = {}
+    for key, value in record.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _records(data: Any) -> tuple[list[dict[str, Any]], dict[str, Any]] | None:
+    """(records, fields of the file itself) of a benchmark file: a list of records, or a dict holding one list of
+    records (its other scalar fields apply to all of them), or one record."""
+    if isinstance(data, list) and data and all(isinstance(r, dict) for r in data):
+        return [_flat(r) for r in data], {}
     if isinstance(data, dict):
         lists = [v for v in data.values() if isinstance(v, list) and v and all(isinstance(r, dict) for r in v)]
-        return lists[0] if lists else [data]
+        if not lists:
+            return [_flat(data)], {}
+        return [_flat(r) for r in lists[0]], {k: v for k, v in data.items() if _scalar(v)}
     return None
 
 
@@ -304,15 +319,16 @@ def records_markdown(path: Path, table: BenchmarkTable) -> str:
     if not path.is_file():
         return f"Not measured yet{how}."
     try:
-        records = _records(json.loads(path.read_text()))
+        found = _records(json.loads(path.read_text()))
     except json.JSONDecodeError as error:
         return f"`{path.name}` is not valid JSON ({error}); rerun{how}."
-    if not records:
+    if not found:
         return f"`{path.name}` holds no records in a shape this page reads (a list of flat records)."
+    records, context = found
     keys = list(dict.fromkeys(k for r in records for k, v in r.items() if _scalar(v)))
     varying = [k for k in keys if len({json.dumps(r.get(k)) for r in records}) > 1]
     columns = [k for k in table.columns if k in keys] or varying
-    common = {k: records[0].get(k) for k in keys if k not in varying and k not in columns}
+    common = {**context, **{k: records[0].get(k) for k in keys if k not in varying and k not in columns}}
     lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     lines += ["| " + " | ".join(_value(r.get(k)) for k in columns) + " |" for r in records]
     shared = ", ".join(f"`{k}` {_value(v)}" for k, v in common.items())

@@ -75,10 +75,11 @@ def test_report_refuses_a_readme_without_markers_and_writes_nothing(tmp_path):
     ('"a string"', "holds no records"),
     ('{"records": [{"n": 1, "rate": 2.5}, {"n": 2, "rate": 3.5}]}', "| 2 | 3.5 |"),
     ('{"n": 1, "nested": {"a": 1}}', "| 1 |"),
+    ('{"seconds": 8, "stages": [{"n": 1, "d": {"rate": 0.5}}]}', "| 1 | 0.5 |"),
 ])
 def test_benchmark_pages_tolerate_missing_and_other_shapes(tmp_path, content, expected):
     path = tmp_path / "bench.json"
     if content is not None:
         path.write_text(content)
     assert expected in records_markdown(path, BenchmarkTable(file="bench.json", title="x", command="make x",
-                                                             columns=["n", "rate"]))
+                                                             columns=["n", "rate", "d.rate"]))

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all report bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	WANDB_MODE=offline $(PY) -m pytest -q $(ARGS)
+
+## The study's tables and curves (results/study/), docs/results.md, docs/benchmarks.md and the README's results
+## region, from the folders under results/
+report: $(STAMP)
+	$(PY) -m tb3nav.recipes.report $(ARGS)
 
 ## Env throughput benchmark -> results/bench_env.json
 bench-env: $(STAMP)

@@ -1,7 +1,7 @@
 """Learner benchmark: updates/s and replayed transitions/s of each algorithm's ``update()``, written as JSON.
 
-    python benchmarks/bench_learner.py [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
-                                           [--threads 2] [--min-time 10] [--out results/bench_learner.json]
+    python -m benchmarks.bench_learner [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
+                                         [--threads 2] [--min-time 10] [--out results/bench_learner.json]
 
 Each record builds the algorithm exactly as ``tb3nav-train`` does (same Hydra config, shapes from the env's specs),
 fills its replay buffer with a random rollout of the batched env, then times ``update(replay.sample())`` after two

@@ -1,0 +1,43 @@
+"""Sweeps through Hydra's launchers (the `[sweep]` extra): a tiny debug grid through joblib (`hydra/launcher=local`)
+and through submitit's local executor, every run in its own directory; a sweep run again skips finished runs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, subprocess_env
+from tb3nav.platform.metrics import read_jsonl
+
+pytest.importorskip("hydra_plugins.hydra_joblib_launcher", reason="the [sweep] extra is not installed")
+pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="the [sweep] extra is not installed")
+
+TINY = ("experiment=debug", "train.total_env_steps=64", "train.eval_every=0", "train.eval_episodes=2",
+        "train.checkpoint_every=0", "logger.progress_bar=false")
+
+
+def _sweep(runs_root, *overrides: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "tb3nav.recipes.train", "-m", *TINY, f"runs_root={runs_root}", *overrides]
+    out = subprocess.run(cmd, cwd=ROOT, env=subprocess_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, f"{' '.join(cmd)}\n{out.stdout[-3000:]}\n{out.stderr[-5000:]}"
+    return out
+
+
+@pytest.mark.parametrize("launcher", ["local", "submitit_local"])
+def test_debug_sweep_runs_every_job_in_its_own_directory(tmp_path, launcher):
+    _sweep(tmp_path, f"hydra/launcher={launcher}", "algo=td3", "seed=0,1")
+    for seed in (0, 1):
+        run_dir = tmp_path / "td3" / f"stage1-beams10-seed{seed}"
+        assert (run_dir / "eval.json").is_file(), f"{run_dir} has no final evaluation"
+        assert read_jsonl(run_dir / "metrics.jsonl")[-1]["train/env_steps"] >= 64
+
+
+def test_sweep_again_skips_finished_runs(tmp_path):
+    _sweep(tmp_path, "hydra/launcher=local", "algo=td3", "seed=0")
+    run_dir = tmp_path / "td3" / "stage1-beams10-seed0"
+    before = {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir() if p.is_file()}
+    out = _sweep(tmp_path, "hydra/launcher=local", "algo=td3", "seed=0")
+    assert "already finished" in out.stdout + out.stderr
+    assert {p.name: p.stat().st_mtime_ns for p in run_dir.iterdir() if p.is_file()} == before

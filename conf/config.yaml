@@ -5,21 +5,26 @@
 defaults:
   - run_schema
   - env: stage1
-  - algo: td3  # the default recipe (`make train`): TD3 reached 100 % on stage 1 / 10 beams by 10k env steps here
+  - algo: td3  # the default recipe (`make train`): the algorithm that learns stage 1 fastest on a CPU (results/td3/)
   - logger: wandb
   - _self_
   - experiment: null  # after _self_: an experiment preset overrides this file's values (e.g. the budget below)
+  - override hydra/job_logging: stdout  # the loop itself writes <run_dir>/train.log, once the run has started
+  - override hydra/hydra_logging: none
 
+# Hydra writes nothing of its own: a command whose config is invalid, or whose run directory is in use, must leave
+# no trace, so the run directory and its record (config.yaml, train.log) are written by the loop once the run starts.
 hydra:
   run:
-    dir: ${run_dir}
+    dir: .
   sweep:
-    dir: ${runs_root}/multirun
-    subdir: ${hydra.job.num}
+    dir: .
+    subdir: .
+  output_subdir: null
   job:
     chdir: false  # paths stay relative to where the command ran; assets are read through importlib.resources
 
-# The default recipe's budget: about 6 minutes on 2 CPU cores (results/td3/stage1-beams10-seed0). Any run can set
+# The default recipe's budget (minutes on a CPU; results/td3/stage1-beams10-seed0 for the figures). Any run can set
 # its own, e.g. train.total_env_steps=100000.
 train:
   total_env_steps: 20000

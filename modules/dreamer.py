@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
@@ -74,7 +74,7 @@ from tb3nav.modules.world_model import (
     build_world_model,
 )
 from tb3nav.platform.algorithm import Algorithm
-from tb3nav.platform.config import AlgoConfig, register_algo_schema
+from tb3nav.platform.config import AlgoConfig, as_schema, require, require_int
 
 __all__ = ["DreamerV3Config", "DreamerV3", "build_dreamerv3", "STORED_KEYS", "STREAM_END_KEY", "SequenceReplayBuffer"]
 
@@ -85,7 +85,7 @@ STREAM_END_KEY = ("collector", "stream_end")
 
 @dataclass
 class DreamerV3Config(AlgoConfig, WorldModelSizes):
-    """DreamerV3 hyperparameters; the defaults are the study's preset (``conf/algo/dreamerv3.yaml`` repeats them).
+    """DreamerV3 hyperparameters; the defaults are the study's preset (``conf/algo/dreamerv3.yaml``).
 
     World model (see :class:`tb3nav.modules.world_model.WorldModelSizes`): ``deter``, ``hidden``, ``stoch`` x
     ``classes``, ``num_blocks``, ``dynamics_layers``, ``prior_layers``, ``posterior_layers``, ``encoder_layers`` x
@@ -161,7 +161,12 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     cudagraph: bool = False
     rssm_scan_unroll: int = 8
     mixed_precision: bool = False
-    presets: dict[str, Any] = field(default_factory=dict)
+    #: ``debug``: a world model and a replay small enough for a whole CI run in seconds (``train.algo_preset=debug``).
+    presets: dict[str, Any] = field(default_factory=lambda: {"debug": {
+        "deter": 16, "hidden": 16, "stoch": 4, "classes": 4, "encoder_layers": 1, "encoder_units": 32,
+        "decoder_layers": 1, "decoder_units": 32, "head_layers": 1, "head_units": 16, "actor_layers": 1,
+        "actor_units": 16, "critic_layers": 1, "critic_units": 16, "imagination_horizon": 4, "batch_size": 4,
+        "seq_len": 8, "train_ratio": 8, "replay_capacity": 4096, "prefill_steps": 16, "lr_warmup_steps": 0}})
 
     def sizes(self) -> WorldModelSizes:
         """The world-model sizes of this config."""
@@ -169,55 +174,34 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
         return WorldModelSizes(**{name: getattr(self, name) for name in names})
 
     def validate(self) -> "DreamerV3Config":
-        """Raise ``ValueError`` naming the first invalid field."""
+        """Raise :class:`tb3nav.platform.config.ConfigError` naming the first invalid field."""
         positive = ["deter", "hidden", "stoch", "classes", "num_blocks", "encoder_layers", "encoder_units",
                     "decoder_layers", "decoder_units", "head_layers", "head_units", "actor_layers", "actor_units",
                     "critic_layers", "critic_units", "imagination_horizon", "batch_size", "seq_len",
                     "replay_capacity", "num_bins", "rssm_scan_unroll"]
         for name in positive:
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        if self.deter % self.num_blocks:
-            raise ValueError(f"algo.deter ({self.deter}) must be divisible by algo.num_blocks ({self.num_blocks})")
-        if not 0.0 < self.discount < 1.0:
-            raise ValueError(f"algo.discount must be in (0, 1), got {self.discount}")
-        if not 0.0 <= self.lmbda <= 1.0:
-            raise ValueError(f"algo.lmbda must be in [0, 1], got {self.lmbda}")
-        if not 0.0 <= self.unimix < 1.0:
-            raise ValueError(f"algo.unimix must be in [0, 1), got {self.unimix}")
-        if not 0.0 < self.slow_critic_tau <= 1.0:
-            raise ValueError(f"algo.slow_critic_tau must be in (0, 1], got {self.slow_critic_tau}")
-        if self.train_ratio <= 0:
-            raise ValueError(f"algo.train_ratio must be > 0, got {self.train_ratio}")
-        if self.prefill_steps < 0:
-            raise ValueError(f"algo.prefill_steps must be >= 0, got {self.prefill_steps}")
-        if not 0.0 <= self.reward_replay_fraction < 1.0:
-            raise ValueError(f"algo.reward_replay_fraction must be in [0, 1), got {self.reward_replay_fraction}")
+            require_int(f"algo.{name}", getattr(self, name), 1)
+        require(self.deter % self.num_blocks == 0, "algo.deter", self.deter,
+                f"it must be divisible by algo.num_blocks ({self.num_blocks})")
+        require(0.0 < self.discount < 1.0, "algo.discount", self.discount, "it must be in (0, 1)")
+        require(0.0 <= self.lmbda <= 1.0, "algo.lmbda", self.lmbda, "it must be in [0, 1]")
+        require(0.0 <= self.unimix < 1.0, "algo.unimix", self.unimix, "it must be in [0, 1)")
+        require(0.0 < self.slow_critic_tau <= 1.0, "algo.slow_critic_tau", self.slow_critic_tau, "it must be in (0, 1]")
+        require(self.train_ratio > 0, "algo.train_ratio", self.train_ratio, "it must be > 0")
+        require_int("algo.prefill_steps", self.prefill_steps, 0)
+        require(0.0 <= self.reward_replay_fraction < 1.0, "algo.reward_replay_fraction", self.reward_replay_fraction,
+                "it must be in [0, 1)")
         for name in ("model_lr", "actor_lr", "critic_lr"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+            require(getattr(self, name) > 0, f"algo.{name}", getattr(self, name), "it must be > 0")
         for part, weight in dict(self.reco_part_weights).items():
-            if not isinstance(weight, (int, float)) or isinstance(weight, bool) or not 0.0 <= float(weight) < math.inf:
-                raise ValueError(f"algo.reco_part_weights.{part} must be a finite number >= 0, got {weight!r}")
+            finite = isinstance(weight, (int, float)) and not isinstance(weight, bool) and 0.0 <= weight < math.inf
+            require(finite, f"algo.reco_part_weights.{part}", weight, "it must be a finite number >= 0")
         return self
-
-
-register_algo_schema("dreamerv3", DreamerV3Config)
 
 
 def coerce_config(cfg: DreamerV3Config | Mapping | DictConfig) -> DreamerV3Config:
     """A validated :class:`DreamerV3Config` from a dataclass, a dict or a Hydra ``DictConfig``."""
-    if isinstance(cfg, DreamerV3Config):
-        return cfg.validate()
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
-    if not isinstance(cfg, Mapping):
-        raise ValueError(f"algo config must be a DreamerV3Config or a mapping, got {type(cfg).__name__}")
-    allowed = {f.name for f in dataclasses.fields(DreamerV3Config)}
-    unknown = sorted(set(cfg) - allowed - {"defaults"})
-    if unknown:
-        raise ValueError(f"unknown algo field(s) {unknown}; allowed: {sorted(allowed)}")
-    return DreamerV3Config(**{k: v for k, v in cfg.items() if k in allowed}).validate()
+    return as_schema(cfg, DreamerV3Config, "algo")
 
 
 def stored_keys(observation_key: NestedKey = "observation") -> list[NestedKey]:

@@ -53,11 +53,10 @@ Example:
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
@@ -75,7 +74,7 @@ from tb3nav.modules.networks import (
     tanh_normal_actor,
 )
 from tb3nav.platform.algorithm import Algorithm
-from tb3nav.platform.config import AlgoConfig, register_algo_schema
+from tb3nav.platform.config import AlgoConfig, as_schema, require, require_int
 
 __all__ = [
     "ExplorationConfig",
@@ -129,6 +128,29 @@ class OffPolicyConfig(AlgoConfig):
     loss_function: str = "l2"
     prefill_steps: int = 1_000
     updates_per_env_step: float = 1.0
+    #: ``debug``: networks and buffers small enough for a whole CI run in seconds (``train.algo_preset=debug``).
+    presets: dict[str, Any] = field(default_factory=lambda: {"debug": {
+        "actor_hidden": [32, 32], "critic_hidden": [32, 32], "batch_size": 32, "replay_size": 2000,
+        "prefill_steps": 64}})
+
+    def validate(self) -> "OffPolicyConfig":
+        """Raise :class:`tb3nav.platform.config.ConfigError` naming the first invalid field."""
+        for name in ("actor_lr", "critic_lr", "updates_per_env_step"):
+            _require_positive(name, getattr(self, name))
+        for name in ("batch_size", "replay_size", "num_critics"):
+            require_int(f"algo.{name}", getattr(self, name), 1)
+        require(0.0 < self.tau <= 1.0, "algo.tau", self.tau, "it must be in (0, 1]")
+        require(0.0 <= self.gamma <= 1.0, "algo.gamma", self.gamma, "it must be in [0, 1]")
+        require_int("algo.prefill_steps", self.prefill_steps, 0)
+        require(self.loss_function in LOSS_FUNCTIONS, "algo.loss_function", self.loss_function,
+                f"allowed values are {', '.join(LOSS_FUNCTIONS)}")
+        require(self.batch_size <= self.replay_size, "algo.batch_size", self.batch_size,
+                f"it must be <= algo.replay_size ({self.replay_size})")
+        return self
+
+
+def _require_positive(name: str, value: float) -> None:
+    require(value > 0, f"algo.{name}", value, "it must be > 0")
 
 
 @dataclass
@@ -158,6 +180,12 @@ class SACConfig(OffPolicyConfig):
     target_entropy: float | None = None
     actor_scale_lb: float = 0.1
 
+    def validate(self) -> "SACConfig":
+        super().validate()
+        for name in ("alpha_lr", "alpha_init", "reward_scale", "actor_scale_lb"):
+            _require_positive(name, getattr(self, name))
+        return self
+
 
 @dataclass
 class ExplorationConfig:
@@ -179,6 +207,15 @@ class ExplorationConfig:
     ou_dt: float = 1e-2
     annealing_steps: int = 0
     final_scale: float = 1.0
+
+    def validate(self) -> "ExplorationConfig":
+        require(self.kind in EXPLORATION_KINDS, "algo.exploration.kind", self.kind,
+                f"allowed values are {', '.join(EXPLORATION_KINDS)}")
+        require(self.sigma >= 0, "algo.exploration.sigma", self.sigma, "it must be >= 0")
+        require_int("algo.exploration.annealing_steps", self.annealing_steps, 0)
+        require(0.0 <= self.final_scale <= 1.0, "algo.exploration.final_scale", self.final_scale,
+                "it must be in [0, 1]")
+        return self
 
 
 @dataclass
@@ -204,67 +241,18 @@ class TD3Config(OffPolicyConfig):
     actor_delay: int = 2
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
 
-
-register_algo_schema("sac", SACConfig)
-register_algo_schema("td3", TD3Config)
-# DDPG is TD3 with options: the same schema, different values in conf/algo/ddpg.yaml.
-register_algo_schema("ddpg", TD3Config)
+    def validate(self) -> "TD3Config":
+        super().validate()
+        require_int("algo.actor_delay", self.actor_delay, 1)
+        require(self.policy_noise >= 0, "algo.policy_noise", self.policy_noise, "it must be >= 0")
+        require(self.noise_clip >= 0, "algo.noise_clip", self.noise_clip, "it must be >= 0")
+        self.exploration.validate()
+        return self
 
 
 def _as_schema(cfg: Any, schema: type) -> Any:
     """``cfg`` (a ``schema`` instance, a DictConfig or a mapping) as a validated ``schema`` instance."""
-    if isinstance(cfg, schema):
-        typed = cfg
-    else:
-        if is_dataclass(cfg):
-            cfg = OmegaConf.structured(cfg)
-        if not isinstance(cfg, (Mapping, DictConfig)):
-            raise ValueError(f"algo config must be a {schema.__name__}, a DictConfig or a mapping; got {type(cfg)}")
-        # Merging into the structured schema rejects unknown fields and wrong types, naming the field.
-        typed = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), cfg))
-    _validate(typed)
-    return typed
-
-
-def _validate(cfg: SACConfig | TD3Config) -> None:
-    def positive(name: str, value: float) -> None:
-        if not value > 0:
-            raise ValueError(f"algo.{name} must be > 0; got {value}")
-
-    for name in ("actor_lr", "critic_lr", "batch_size", "replay_size", "updates_per_env_step", "num_critics"):
-        positive(name, getattr(cfg, name))
-    if not 0.0 < cfg.tau <= 1.0:
-        raise ValueError(f"algo.tau must be in (0, 1]; got {cfg.tau}")
-    if not 0.0 <= cfg.gamma <= 1.0:
-        raise ValueError(f"algo.gamma must be in [0, 1]; got {cfg.gamma}")
-    if cfg.prefill_steps < 0:
-        raise ValueError(f"algo.prefill_steps must be >= 0; got {cfg.prefill_steps}")
-    if cfg.loss_function not in LOSS_FUNCTIONS:
-        raise ValueError(f"algo.loss_function must be one of {LOSS_FUNCTIONS}; got {cfg.loss_function!r}")
-    if cfg.batch_size > cfg.replay_size:
-        raise ValueError(f"algo.batch_size ({cfg.batch_size}) must be <= algo.replay_size ({cfg.replay_size})")
-    if isinstance(cfg, SACConfig):
-        positive("alpha_lr", cfg.alpha_lr)
-        positive("alpha_init", cfg.alpha_init)
-        positive("reward_scale", cfg.reward_scale)
-        positive("actor_scale_lb", cfg.actor_scale_lb)
-    else:
-        if cfg.actor_delay < 1:
-            raise ValueError(f"algo.actor_delay must be >= 1; got {cfg.actor_delay}")
-        if cfg.policy_noise < 0 or cfg.noise_clip < 0:
-            raise ValueError(
-                f"algo.policy_noise and algo.noise_clip must be >= 0; got {cfg.policy_noise}, {cfg.noise_clip}"
-            )
-        exp = cfg.exploration
-        if exp.kind not in EXPLORATION_KINDS:
-            raise ValueError(f"algo.exploration.kind must be one of {EXPLORATION_KINDS}; got {exp.kind!r}")
-        if exp.sigma < 0:
-            raise ValueError(f"algo.exploration.sigma must be >= 0; got {exp.sigma}")
-        if exp.annealing_steps < 0 or not 0.0 <= exp.final_scale <= 1.0:
-            raise ValueError(
-                "algo.exploration.annealing_steps must be >= 0 and algo.exploration.final_scale in [0, 1]; "
-                f"got {exp.annealing_steps}, {exp.final_scale}"
-            )
+    return as_schema(cfg, schema, "algo")
 
 
 # ------------------------------------------------------------------------------------------------ shared parts

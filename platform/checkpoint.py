@@ -1,16 +1,20 @@
-"""Checkpoints: atomic writes, RNG capture, and loud failures on a corrupt or mismatched file.
+"""Checkpoints: what a run saves to resume exactly, and loud one-line failures on a corrupt or mismatched file.
 
 A checkpoint (``last.pt``, ``best.pt``) is one ``torch.save`` dict::
 
-    format        CHECKPOINT_FORMAT
-    algo_name     cfg.algo.name
-    config_hash   tb3nav.platform.config.config_hash(resolved config)
-    config        the resolved config (a plain dict)
-    loop          the loop's counters (env steps, updates, episodes, pending statistics, best score, ...)
-    algorithm     Algorithm.state_dict()
-    rng           torch / cuda / numpy / python states and every torch.Generator of the env (see capture_rng)
+    format         CHECKPOINT_FORMAT
+    algo_name      cfg.algo.name
+    config_hash    tb3nav.platform.config.config_hash(resolved config)
+    config         the resolved config (a plain dict)
+    loop           the loop's counters (env steps, updates, episodes, pending statistics, best score, ...)
+    algorithm      Algorithm.state_dict()
+    env_transforms the env transforms' state_dict (e.g. an algorithm's observation normaliser)
+    env            the env's own state (``checkpoint_state()``, where the env has one) and the loop's carried
+                   tensordict (the next step's input), so that episodes in flight go on as if never stopped
+    rng            torch / cuda / numpy / python global states (see capture_rng)
+    replay_buffer  the name of the replay-buffer file saved with it (``replay_buffer-<env steps>.pt``), or None
 
-Writes go to ``<name>.tmp`` then ``os.replace``, so a run killed mid-write leaves the previous checkpoint intact.
+Writes are atomic (:mod:`tb3nav.platform.files`), so a run killed mid-write leaves the previous checkpoint intact.
 """
 
 from __future__ import annotations
@@ -26,48 +30,49 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from tb3nav.platform.cli import UserError, one_line
+from tb3nav.platform.files import atomic_torch_save
+
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "BUFFER_FORMAT",
     "CheckpointError",
     "atomic_torch_save",
     "load_checkpoint",
     "check_compatible",
     "capture_rng",
     "restore_rng",
-    "env_generators",
 ]
 
 CHECKPOINT_FORMAT = "tb3nav-checkpoint-v1"
+#: ``format`` of a replay-buffer file (``replay_buffer-<env steps>.pt``), so that one given as a checkpoint is named.
+BUFFER_FORMAT = "tb3nav-replay-buffer-v1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be read, or that belongs to another run."""
-
-
-def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to ``path`` through a temporary file and ``os.replace`` (atomic on POSIX)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as handle:
-        torch.save(obj, handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint written by the loop; a missing, truncated or foreign file is a :class:`CheckpointError`."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+        raise CheckpointError(f"checkpoint {path}: no such file; give the path of a last.pt or best.pt written by "
+                              "tb3nav-train")
     try:
-        # Our own files: they hold numpy/python RNG states and replay tensordicts, which weights_only refuses.
+        # Our own files: they hold numpy/python RNG states and tensordicts, which weights_only refuses.
         state = torch.load(path, map_location=map_location, weights_only=False)
     except Exception as error:
-        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or unreadable ({type(error).__name__}: {error})") from error
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"checkpoint {str(path)!r} has format {found!r}, expected {CHECKPOINT_FORMAT!r}")
+        raise CheckpointError(f"checkpoint {path}: truncated or corrupt ({type(error).__name__}: "
+                              f"{one_line(error)[:120]}); use another checkpoint, or delete it to start the run "
+                              "afresh") from error
+    found = state.get("format") if isinstance(state, dict) else type(state).__name__
+    if found == BUFFER_FORMAT:
+        raise CheckpointError(f"checkpoint {path}: a replay-buffer file, not a checkpoint; give the run's last.pt or "
+                              "best.pt")
+    if found != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path}: format {found!r} is not {CHECKPOINT_FORMAT!r}; give a last.pt or "
+                              "best.pt written by tb3nav-train")
     return state
 
 
@@ -120,8 +125,8 @@ def check_compatible(state: Mapping[str, Any], *, algo_name: str, config_hash: s
     """
     if state["algo_name"] != algo_name:
         raise CheckpointError(
-            f"checkpoint {str(path)!r} was written by algo {state['algo_name']!r}, this run is algo {algo_name!r}; "
-            "use another run_dir"
+            f"checkpoint {path}: written by algo {state['algo_name']!r}, this command runs algo {algo_name!r}; give "
+            f"another run_dir, or algo={state['algo_name']}"
         )
     if state["config_hash"] == config_hash:
         return []
@@ -137,55 +142,27 @@ def check_compatible(state: Mapping[str, Any], *, algo_name: str, config_hash: s
         if not any(line.startswith(key) for key in HASH_EXCLUDED_KEYS)
     ]
     raise CheckpointError(
-        f"checkpoint {str(path)!r} was written with another config (hash {state['config_hash']} vs "
-        f"{config_hash}); differences (checkpoint vs now): {differences[:10]}; use another run_dir or the "
-        "checkpoint's config"
+        f"checkpoint {path}: written with another config (checkpoint vs now: {', '.join(differences[:10])}); give "
+        "another run_dir, or the checkpoint's values"
     )
 
 
-def env_generators(env: Any) -> dict[str, torch.Generator]:
-    """Every ``torch.Generator`` held as an attribute of ``env`` or of the envs it wraps (TransformedEnv chains)."""
-    from torchrl.envs import TransformedEnv
-
-    found: dict[str, torch.Generator] = {}
-    depth, current = 0, env
-    while current is not None:
-        for name, value in vars(current).items():
-            if isinstance(value, torch.Generator):
-                found[f"{depth}.{name}"] = value
-        current = current.base_env if isinstance(current, TransformedEnv) else None
-        depth += 1
-    return found
-
-
-def capture_rng(env: Any = None) -> dict[str, Any]:
-    """RNG states of torch (CPU and CUDA), numpy's legacy global RNG, python's ``random`` and the env's generators."""
-    state: dict[str, Any] = {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-        "env": {name: gen.get_state() for name, gen in (env_generators(env) if env is not None else {}).items()},
-    }
+def capture_rng() -> dict[str, Any]:
+    """The global RNG states: torch (CPU and CUDA), numpy's legacy global RNG and python's ``random``. The env's own
+    generators are part of its ``checkpoint_state()``."""
+    state: dict[str, Any] = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
 
 
-def restore_rng(state: Mapping[str, Any], env: Any = None) -> None:
-    """Inverse of :func:`capture_rng`; an env whose generators differ from the saved ones is a CheckpointError."""
+def restore_rng(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng`."""
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    if env is not None:
-        generators = env_generators(env)
-        if set(generators) != set(state["env"]):
-            raise CheckpointError(
-                f"env random generators {sorted(generators)} differ from the checkpoint's {sorted(state['env'])}"
-            )
-        for name, gen in generators.items():
-            gen.set_state(state["env"][name])
 
 
 def compact_buffer_state(state: dict) -> dict:

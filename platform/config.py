@@ -1,64 +1,81 @@
-"""Typed schemas of the Hydra config tree (``conf/``) and the algorithm schema registry.
+"""Typed schemas of the Hydra config tree (``conf/``), the one converter to them, and the algorithm schema table.
 
 The tree has four groups and a few root keys::
 
     env/         NavEnvConfig (tb3nav.envs.nav_env), one file per stage: stage1.yaml ... stage6.yaml
-    algo/        one AlgoConfig subclass per algorithm, registered by its module (sac, ddpg, td3, dreamerv3, ...)
+    algo/        one AlgoConfig subclass per algorithm, listed in ALGO_SCHEMAS (sac, ddpg, td3, dreamerv3)
     logger/      LoggerConfig: JSONL + CSV always, wandb offline by default
     experiment/  ``# @package _global_`` override files (debug, paper, ...)
     train        TrainConfig: step budget, intervals, evaluation, checkpoints, device, threads
     seed, runs_root, run_name, run_dir
 
-Every algorithm module defines a dataclass that subclasses :class:`AlgoConfig` and registers it with
-:func:`register_algo_schema`; ``conf/algo/<name>.yaml`` then lists ``<name>_schema`` first in its defaults, so a
-wrong field or a wrong type is a Hydra error naming the field. :func:`register_configs` puts every schema in
-Hydra's ``ConfigStore``; the recipes call it before composing.
+Each schema checks its own values in ``validate()``; :func:`as_schema` turns a DictConfig, a mapping or the
+dataclass itself into a validated schema instance, and :func:`validate_run` does so for every section of a
+composed run config. The YAML files hold only what differs from their schema's defaults. :func:`register_configs`
+puts every schema in Hydra's ``ConfigStore``; the recipes call it before composing.
 
 Example::
 
     from hydra import compose, initialize_config_module
-    from tb3nav.platform.config import register_configs
+    from tb3nav.platform.config import register_configs, validate_run
 
     register_configs()
     with initialize_config_module("tb3nav.conf", version_base="1.3"):
-        cfg = compose("config", overrides=["algo=sac", "env=stage1", "experiment=debug"])
+        cfg = validate_run(compose("config", overrides=["algo=sac", "env=stage1", "experiment=debug"]))
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib
-import importlib.util
 import json
+from collections.abc import Mapping
 from dataclasses import MISSING as MISSING_DEFAULT
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Callable, Optional
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any, Callable, Iterator, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+
+from tb3nav.platform.cli import UserError
 
 __all__ = [
     "AlgoConfig",
-    "register_algo_schema",
     "ALGO_SCHEMAS",
-    "ALGORITHM_MODULES",
+    "ConfigError",
     "LoggerConfig",
     "TrainConfig",
     "RunConfig",
-    "import_algorithm_modules",
+    "algo_schema",
+    "as_schema",
+    "require",
     "register_configs",
     "resolve_callable",
     "apply_algo_preset",
-    "validate_config",
+    "validate_run",
     "config_hash",
     "schema_defaults",
     "HASH_EXCLUDED_KEYS",
 ]
 
-#: Modules whose import registers algorithm schemas (imported by the recipes before composing the config).
-ALGORITHM_MODULES: list[str] = ["tb3nav.modules.model_free", "tb3nav.modules.dreamer"]
 
-#: name -> schema dataclass, filled by :func:`register_algo_schema`.
-ALGO_SCHEMAS: dict[str, type] = {}
+class ConfigError(UserError, ValueError):
+    """A config value that is not allowed. The message reads ``<field>: <problem>; <allowed values or the fix>``."""
+
+
+def require(ok: bool, name: str, value: Any, allowed: str) -> None:
+    """Raise :class:`ConfigError` ``<name>: <value> is not allowed; <allowed>`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{name}: {value!r} is not allowed; {allowed}")
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def require_int(name: str, value: Any, low: int) -> None:
+    """``value`` must be an integer >= ``low``."""
+    require(_is_int(value) and value >= low, name, value, f"it must be an integer >= {low}")
 
 
 @dataclass
@@ -75,15 +92,6 @@ class AlgoConfig:
     name: str = "???"
     builder: str = "???"
     presets: dict[str, Any] = field(default_factory=dict)
-
-
-def register_algo_schema(name: str, schema: type) -> type:
-    """Register ``schema`` (a dataclass subclassing :class:`AlgoConfig`) as ``algo/<name>_schema``."""
-    if not issubclass(schema, AlgoConfig):
-        raise TypeError(f"{schema!r} must subclass AlgoConfig")
-    ALGO_SCHEMAS[name] = schema
-    _store_algo_schema(name, schema)
-    return schema
 
 
 @dataclass
@@ -105,6 +113,16 @@ class LoggerConfig:
     log_every: int = 1_000
     progress_bar: bool = True
 
+    def validate(self) -> "LoggerConfig":
+        modes = ("offline", "online", "disabled")
+        require(self.wandb_mode in modes, "logger.wandb_mode", self.wandb_mode, f"allowed values are {', '.join(modes)}")
+        require_int("logger.log_every", self.log_every, 1)
+        return self
+
+
+#: ``train.device`` values besides ``cuda:<index>``.
+DEVICES = ("cpu", "cuda", "auto")
+
 
 @dataclass
 class TrainConfig:
@@ -112,7 +130,7 @@ class TrainConfig:
 
     Attributes:
         total_env_steps: env steps to collect (one env step = one robot's transition).
-        frames_per_batch: env steps per collector batch; rounded up to a multiple of ``env.num_robots``.
+        frames_per_batch: env steps per collected batch; rounded up to a multiple of ``env.num_robots``.
         eval_every: env steps between two periodic evaluations (0: only the final one).
         eval_episodes: completed episodes per evaluation.
         eval_num_robots: robots of the evaluation env (``None``: as ``env.num_robots``).
@@ -120,11 +138,11 @@ class TrainConfig:
         eval_gif: save the first evaluation frames of each evaluation as a GIF (and log it to wandb as video).
         eval_gif_frames: the most frames per GIF.
         checkpoint_every: env steps between two ``last.pt`` checkpoints (0: only at the end).
-        checkpoint_replay_buffer: also save the replay buffer (``replay_buffer.pt``, only the rows written so far)
-            with each ``last.pt``, so a resumed run continues on the same data and loses nothing. On by default;
-            ``false`` saves disk (360 beams: ~3 kB per stored transition) at a price: a resumed run then refills
-            the buffer with ``algo.prefill_steps`` env steps of its current policy before its next update, and
-            the update count continues at the same ratio.
+        checkpoint_replay_buffer: also save the replay buffer (only the rows written so far) with each ``last.pt``,
+            so a resumed run continues on the same data and loses nothing. ``false`` saves disk (360 beams: ~3 kB
+            per stored transition) at a price: a resumed run then refills the buffer with ``algo.prefill_steps``
+            env steps of its current policy before its next update, and the update count continues at the same
+            ratio.
         resume: restart from ``<run_dir>/last.pt`` when it exists (the same command resumes a killed run).
             ``False`` with a checkpoint present is an error, never a silent fresh start over old files.
         algo_preset: name of an entry of ``algo.presets`` to merge into ``algo`` (e.g. ``debug``).
@@ -147,6 +165,18 @@ class TrainConfig:
     device: str = "cpu"
     threads: int = 2
 
+    def validate(self) -> "TrainConfig":
+        for key in ("total_env_steps", "frames_per_batch", "eval_episodes", "eval_gif_frames"):
+            require_int(f"train.{key}", getattr(self, key), 1)
+        for key in ("eval_every", "checkpoint_every", "threads"):
+            require_int(f"train.{key}", getattr(self, key), 0)
+        if self.eval_num_robots is not None:
+            require_int("train.eval_num_robots", self.eval_num_robots, 1)
+        device = self.device
+        require(device in DEVICES or (device.startswith("cuda:") and device[5:].isdigit()), "train.device", device,
+                f"allowed values are {', '.join(DEVICES)}, cuda:<index>")
+        return self
+
 
 @dataclass
 class RunConfig:
@@ -163,101 +193,157 @@ class RunConfig:
     run_dir: str = "${runs_root}/${run_name}"
 
 
-def _store_algo_schema(name: str, schema: type) -> None:
-    from hydra.core.config_store import ConfigStore
+class _SchemaTable(Mapping):
+    """``name -> schema class`` from ``"package.module:Class"`` paths, imported on first use: the algorithm modules
+    import this one (for :class:`AlgoConfig`), so this module cannot import them at its top."""
 
-    ConfigStore.instance().store(group="algo", name=f"{name}_schema", node=schema)
+    def __init__(self, paths: dict[str, str]):
+        self.paths = paths
+
+    def __getitem__(self, name: str) -> type:
+        if name not in self.paths:
+            raise KeyError(name)
+        return resolve_callable(self.paths[name], f"ALGO_SCHEMAS[{name!r}]")
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
 
 
-def import_algorithm_modules(modules: list[str] | None = None) -> list[str]:
-    """Import every module of ``ALGORITHM_MODULES`` that exists, so that their schemas register.
+#: Every algorithm of ``conf/algo/`` and its schema. DDPG is TD3 with options: the same schema, other values.
+ALGO_SCHEMAS: Mapping[str, type] = _SchemaTable({
+    "sac": "tb3nav.modules.model_free:SACConfig",
+    "td3": "tb3nav.modules.model_free:TD3Config",
+    "ddpg": "tb3nav.modules.model_free:TD3Config",
+    "dreamerv3": "tb3nav.modules.dreamer:DreamerV3Config",
+})
 
-    A module that does not exist (yet) is skipped; any other import error of a module that exists propagates.
-    Returns the imported module names.
-    """
-    imported = []
-    for name in ALGORITHM_MODULES if modules is None else modules:
-        if importlib.util.find_spec(name) is None:
-            continue
-        importlib.import_module(name)
-        imported.append(name)
-    return imported
+
+def algo_schema(algo_cfg: Mapping[str, Any]) -> type | None:
+    """The schema of an algo config: by its name, else the schema whose default builder it uses (a preset file such
+    as ``dreamerv3_small.yaml`` extends another algorithm's file); ``None`` for an algorithm outside the table."""
+    name = algo_cfg.get("name")
+    if name in ALGO_SCHEMAS:
+        return ALGO_SCHEMAS[name]
+    for schema in ALGO_SCHEMAS.values():
+        if schema().builder == algo_cfg.get("builder"):
+            return schema
+    return None
 
 
 def register_configs() -> None:
-    """Put every schema in Hydra's ConfigStore: ``run_schema``, ``env/nav_env_schema``, ``logger/logger_schema``,
-    ``algo/<name>_schema`` for each registered algorithm (importing ``ALGORITHM_MODULES`` first)."""
+    """Put every schema in Hydra's ConfigStore: ``run_schema``, ``env/nav_env_schema``, ``logger/logger_schema``
+    and ``algo/<name>_schema`` for each entry of :data:`ALGO_SCHEMAS`."""
     from hydra.core.config_store import ConfigStore
 
     from tb3nav.envs.nav_env import NavEnvConfig
 
-    cs = ConfigStore.instance()
-    cs.store(name="run_schema", node=RunConfig)
-    cs.store(group="env", name="nav_env_schema", node=NavEnvConfig)
-    cs.store(group="logger", name="logger_schema", node=LoggerConfig)
-    import_algorithm_modules()
+    store = ConfigStore.instance()
+    store.store(name="run_schema", node=RunConfig)
+    store.store(group="env", name="nav_env_schema", node=NavEnvConfig)
+    store.store(group="logger", name="logger_schema", node=LoggerConfig)
     for name, schema in ALGO_SCHEMAS.items():
-        _store_algo_schema(name, schema)
+        store.store(group="algo", name=f"{name}_schema", node=schema)
+
+
+def _one_line(error: Exception) -> str:
+    """An omegaconf error's first line names the key and the problem; the rest is its object dump."""
+    return " ".join(str(error).splitlines()[:1]).strip() or type(error).__name__
+
+
+def as_schema(cfg: Any, schema: type, section: str = "") -> Any:
+    """``cfg`` (a ``schema`` instance, another dataclass, a DictConfig or a mapping) as a validated ``schema``
+    instance: merging into the structured schema rejects unknown fields and wrong types, then the schema's own
+    ``validate()`` checks the values. Any problem is a :class:`ConfigError` naming the field (``section``, e.g.
+    ``algo``, prefixes the name of a field omegaconf rejects)."""
+    try:
+        if isinstance(cfg, schema):
+            typed = cfg
+        else:
+            if is_dataclass(cfg):
+                cfg = OmegaConf.structured(cfg)
+            if not isinstance(cfg, (Mapping, DictConfig)):
+                raise ConfigError(f"{section or 'config'}: a {type(cfg).__name__} is not allowed; "
+                                  f"give a {schema.__name__}, a DictConfig or a mapping")
+            typed = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), cfg))
+        validate = getattr(typed, "validate", None)
+        return validate() or typed if validate is not None else typed
+    except ConfigError:
+        raise
+    except ConfigKeyError as error:
+        key = getattr(error, "key", None) or getattr(error, "full_key", None)
+        known = ", ".join(f.name for f in fields(schema))
+        raise ConfigError(f"{section + '.' if section else ''}{key}: unknown {section or 'config'} field; the fields "
+                          f"of {schema.__name__} are {known}") from error
+    except OmegaConfBaseException as error:
+        key = getattr(error, "full_key", None)
+        where = f"{section}.{key}" if section and key else (key or section or "config")
+        raise ConfigError(f"{where}: {_one_line(error)}; see {schema.__name__} for the fields and types") from error
+    except ValueError as error:
+        raise ConfigError(_one_line(error)) from error
 
 
 def resolve_callable(path: str, field_name: str = "algo.builder") -> Callable:
-    """``"package.module:function"`` -> the function; a malformed or missing path is a ValueError naming the field."""
-    if not isinstance(path, str) or path.count(":") != 1:
-        raise ValueError(f"{field_name}={path!r} must be 'package.module:function'")
+    """``"package.module:function"`` -> the function; a malformed or missing path is a ConfigError naming the
+    field."""
+    require(isinstance(path, str) and path.count(":") == 1, field_name, path, "it must read 'package.module:function'")
     module_name, attr = path.split(":")
-    module = importlib.import_module(module_name)
     try:
-        return getattr(module, attr)
-    except AttributeError:
-        raise ValueError(f"{field_name}={path!r}: module {module_name!r} has no attribute {attr!r}") from None
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as error:
+        if error.name is None or not module_name.startswith(error.name):
+            raise  # the module exists but one of its own imports is missing: a broken install, not a config value
+        raise ConfigError(f"{field_name}: {path!r} names no importable module {module_name!r}; "
+                          "give 'package.module:function'") from None
+    require(hasattr(module, attr), field_name, path, f"module {module_name!r} has no attribute {attr!r}")
+    return getattr(module, attr)
 
 
 def apply_algo_preset(cfg: DictConfig) -> DictConfig:
     """Merge ``cfg.algo.presets[cfg.train.algo_preset]`` into ``cfg.algo`` (in place; returns ``cfg``).
 
-    An unknown preset name is a ValueError listing the presets; a preset naming a field the algorithm schema does
+    An unknown preset name is a ConfigError listing the presets; a preset naming a field the algorithm schema does
     not have is an error naming that field (the schema is struct).
     """
     preset = cfg.train.algo_preset
     if preset is None:
         return cfg
     presets = cfg.algo.get("presets") or {}
-    if preset not in presets:
-        raise ValueError(
-            f"train.algo_preset={preset!r} is not a preset of algo {cfg.algo.name!r}; choices: {sorted(presets)}"
-        )
+    require(preset in presets, "train.algo_preset", preset,
+            f"the presets of algo {cfg.algo.name!r} are {', '.join(sorted(presets)) or 'none'}")
     overrides = OmegaConf.to_container(presets[preset], resolve=False)
     try:
         cfg.algo = OmegaConf.merge(cfg.algo, overrides)
-    except Exception as error:  # omegaconf's errors name the key; add which preset it came from
-        raise ValueError(f"algo.presets.{preset} of algo {cfg.algo.name!r} does not fit its schema: {error}") from error
+    except OmegaConfBaseException as error:
+        raise ConfigError(f"algo.presets.{preset}: {_one_line(error)}; a preset may set only fields of the algo "
+                          "schema") from error
     return cfg
 
 
-def _positive(cfg: DictConfig, key: str, allow_zero: bool = False) -> None:
-    value = OmegaConf.select(cfg, key)
-    low = 0 if allow_zero else 1
-    if not isinstance(value, int) or value < low:
-        raise ValueError(f"{key}={value!r} must be an integer >= {low}")
+def validate_run(cfg: DictConfig) -> DictConfig:
+    """Apply the algo preset, then check every section of a composed run config against its schema (the env's,
+    the algorithm's when :data:`ALGO_SCHEMAS` knows it, ``train``, ``logger``) and resolve every interpolation.
+    Nothing is built or written; the first problem is a :class:`ConfigError`. Returns ``cfg``."""
+    from tb3nav.envs.nav_env import NavEnvConfig
 
-
-def validate_config(cfg: DictConfig) -> None:
-    """Check the platform's own values (types are checked by the schemas); ValueError naming the field."""
-    for key in ("train.total_env_steps", "train.frames_per_batch", "train.eval_episodes", "logger.log_every"):
-        _positive(cfg, key)
-    for key in ("train.eval_every", "train.checkpoint_every", "train.threads"):
-        _positive(cfg, key, allow_zero=True)
-    if cfg.train.eval_num_robots is not None:
-        _positive(cfg, "train.eval_num_robots")
-    device = cfg.train.device
-    if not (device in ("cpu", "cuda", "auto") or device.startswith("cuda:")):
-        raise ValueError(f"train.device={device!r} must be one of 'cpu', 'cuda', 'cuda:<index>', 'auto'")
-    modes = ("offline", "online", "disabled")
-    if cfg.logger.wandb_mode not in modes:
-        raise ValueError(f"logger.wandb_mode={cfg.logger.wandb_mode!r} must be one of {list(modes)}")
+    cfg = apply_algo_preset(cfg)
+    as_schema(cfg.train, TrainConfig, "train")
+    as_schema(cfg.logger, LoggerConfig, "logger")
+    as_schema(cfg.env, NavEnvConfig, "env")
+    schema = algo_schema(cfg.algo)
+    if schema is not None:
+        as_schema(cfg.algo, schema, "algo")
     for key in ("name", "builder"):
-        if OmegaConf.is_missing(cfg.algo, key):
-            raise ValueError(f"algo.{key} is missing: every conf/algo/*.yaml sets name and builder")
+        require(not OmegaConf.is_missing(cfg.algo, key), f"algo.{key}", "???",
+                "every conf/algo/*.yaml sets name and builder")
+    try:
+        OmegaConf.resolve(OmegaConf.create(OmegaConf.to_container(cfg, resolve=False)))
+    except OmegaConfBaseException as error:
+        raise ConfigError(f"{getattr(error, 'full_key', 'config')}: {_one_line(error)}; fix the interpolation") \
+            from error
+    return cfg
 
 
 #: Keys that may change between a run and its resumption without invalidating the checkpoint.

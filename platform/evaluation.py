@@ -19,6 +19,7 @@ Example::
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -30,6 +31,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from tb3nav.platform.files import atomic_write_text
 
 __all__ = ["EpisodeRecord", "EvaluationResult", "robot_quotas", "evaluate_policy", "OUTCOMES"]
 
@@ -78,11 +81,12 @@ class EvaluationResult:
         stem.parent.mkdir(parents=True, exist_ok=True)
         csv_path, json_path = stem.with_suffix(".csv"), stem.with_suffix(".json")
         rows = [asdict(e) for e in self.episodes]
-        with open(csv_path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(EpisodeRecord.__dataclass_fields__))
-            writer.writeheader()
-            writer.writerows(rows)
-        json_path.write_text(json.dumps({**self.summary(), **(extra or {}), "per_episode": rows}, indent=1))
+        table = io.StringIO()
+        writer = csv.DictWriter(table, fieldnames=list(EpisodeRecord.__dataclass_fields__))
+        writer.writeheader()
+        writer.writerows(rows)
+        atomic_write_text(csv_path, table.getvalue())
+        atomic_write_text(json_path, json.dumps({**self.summary(), **(extra or {}), "per_episode": rows}, indent=1))
         return csv_path, json_path
 
 

@@ -1,9 +1,9 @@
 """The one training loop of tb3nav: collect, store, update, log, evaluate, checkpoint. It never asks which
 algorithm it runs; everything algorithm-specific comes through :class:`tb3nav.platform.algorithm.Algorithm`.
 
-One iteration::
+One iteration (:func:`_train_iteration`)::
 
-    batch = next(collector)                  # [N, T] from the batched env (random actions during the prefill,
+    batch = collect_batch(env, policy, ...)  # [N, T] from the batched env (random actions during the prefill,
                                              #  then algo.collect_policy under ExplorationType.RANDOM)
     replay_buffer.extend(batch)              # the algorithm's buffer (flat, or sequences via SliceSampler)
     algo.on_collected(batch, env_steps)
@@ -15,15 +15,18 @@ Update ratio: after the prefill, the total number of updates is always
 count, so the ratio holds for any number of robots and any batch size; no burst for the prefill itself).
 ``learn_start_env_steps`` is ``algo.prefill_steps`` for a fresh run.
 
-The collector is synchronous: collection and learning alternate, so the learner may use every core without
-fighting the simulator (shared/notes/performance.md: a 2-thread learner beside a busy core is ~10x slower).
+Collection and learning alternate in one process, so the learner may use every core without fighting the simulator.
+The loop steps the env itself rather than through TorchRL's ``Collector``: the tensordict carried from one batch to
+the next (the next step's input: observation, recurrent state, ``is_init``, running episode return and length) must
+go into the checkpoint, and the collector keeps it only in private attributes.
 
-Resume: ``<run_dir>/last.pt`` holds the algorithm's state, the loop's counters and statistics, every RNG state
-(torch, numpy, python, the env's generators) and, if ``train.checkpoint_replay_buffer``, the replay buffer
-(``replay_buffer.pt``). A restarted run loads it, truncates ``metrics.jsonl``/``.csv`` to the checkpoint's step
-and continues; the episodes that were running at the checkpoint restart from a reset. Without a saved replay
-buffer the run first refills ``algo.prefill_steps`` env steps with its current policy, then updates continue at
-the same ratio.
+Exact resume: ``<run_dir>/last.pt`` (saved at batch boundaries only) holds the algorithm's state, the loop's counters
+and logging window, the env's own state (``checkpoint_state()``, where the env has one) with the carried tensordict,
+every global RNG state and, if ``train.checkpoint_replay_buffer``, the name of the replay-buffer file saved with it.
+A run killed at any moment and started again with the same command loads it, drops the metric rows past its step
+and continues as if it had never stopped. An env without ``checkpoint_state`` restarts its episodes from a reset.
+Without a saved replay buffer the run first refills ``algo.prefill_steps`` env steps with its current policy, then
+updates continue at the same ratio.
 """
 
 from __future__ import annotations
@@ -35,7 +38,6 @@ import math
 import random
 import secrets
 import shlex
-import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -46,26 +48,36 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from tb3nav.envs.render import save_gif
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.checkpoint import (
+    BUFFER_FORMAT,
+    CHECKPOINT_FORMAT,
     CheckpointError,
-    atomic_torch_save,
     capture_rng,
     check_compatible,
     compact_buffer_state,
     expand_buffer_state,
     load_checkpoint,
     restore_rng,
-    CHECKPOINT_FORMAT,
 )
-from tb3nav.platform.config import apply_algo_preset, config_hash, resolve_callable, schema_defaults, validate_config
-from tb3nav.envs.render import save_gif
+from tb3nav.platform.cli import one_line
+from tb3nav.platform.config import (
+    ConfigError,
+    as_schema,
+    config_hash,
+    require,
+    resolve_callable,
+    schema_defaults,
+    validate_run,
+)
 from tb3nav.platform.evaluation import OUTCOMES, EvaluationResult, evaluate_policy
+from tb3nav.platform.files import atomic_torch_save, atomic_write_text
 from tb3nav.platform.metrics import MetricLogger, start_wandb
+from tb3nav.platform.rundir import RunDirectory
 
 __all__ = [
     "train",
@@ -73,7 +85,9 @@ __all__ = [
     "restore_checkpoint",
     "RestoredRun",
     "build_run",
+    "collect_batch",
     "make_env_stack",
+    "finish_env_stack",
     "resolve_device",
     "seed_everything",
     "LoopState",
@@ -82,6 +96,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: The evaluation env's seed is ``seed + EVAL_SEED_OFFSET``: its own goal stream, the same at every evaluation.
+EVAL_SEED_OFFSET = 1_000_003
 
 
 def _invocation() -> str:
@@ -94,9 +111,6 @@ def _invocation() -> str:
     if spec is not None and spec.name:
         return shlex.join(["python", "-m", spec.name.removesuffix(".__main__"), *sys.argv[1:]])
     return shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])
-
-#: The evaluation env's seed is ``seed + EVAL_SEED_OFFSET``: its own goal stream, the same at every evaluation.
-EVAL_SEED_OFFSET = 1_000_003
 
 
 def seed_everything(seed: int) -> None:
@@ -111,8 +125,8 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"train.device={name!r} but CUDA is not available; use 'cpu' or 'auto'")
+    require(device.type != "cuda" or torch.cuda.is_available(), "train.device", name,
+            "CUDA is not available here; use cpu or auto")
     return device
 
 
@@ -141,6 +155,45 @@ def finish_env_stack(env: TransformedEnv, algo: Algorithm) -> TransformedEnv:
     env.append_transform(RewardSum())
     env.append_transform(StepCounter())
     return env
+
+
+def build_algorithm(algo_cfg: DictConfig, env: TransformedEnv, device: torch.device) -> Algorithm:
+    """``algo.builder(algo_cfg, env, device)``; a builder's ValueError (a config it cannot build) is a ConfigError."""
+    builder = resolve_callable(algo_cfg.builder)
+    try:
+        algo = builder(algo_cfg, env, device)
+    except ConfigError:
+        raise
+    except ValueError as error:
+        raise ConfigError(one_line(error)) from error
+    require(isinstance(algo, Algorithm), "algo.builder", algo_cfg.builder,
+            f"it returned a {type(algo).__name__}, not a tb3nav.platform.algorithm.Algorithm")
+    return algo
+
+
+@torch.no_grad()
+def collect_batch(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], carried: TensorDictBase,
+                  steps: int, *, random_actions: bool, policy_device: torch.device | None = None,
+                  ) -> tuple[TensorDictBase, TensorDictBase]:
+    """``steps`` env steps from ``carried`` (the next step's input): returns the batch ``[*env.batch_size, steps]``
+    and the tensordict to carry into the next batch.
+
+    Random actions (the replay prefill) come from the env's action spec, drawn from torch's global RNG, so that a
+    checkpoint's RNG state covers them; otherwise ``policy`` acts under ``ExplorationType.RANDOM``. An episode that
+    ends is reset by ``env.step_and_maybe_reset`` inside the batch.
+    """
+    frames = []
+    with set_exploration_type(ExplorationType.RANDOM):
+        for _ in range(steps):
+            if random_actions:
+                carried = env.rand_action(carried)
+            elif policy_device is not None and policy_device != env.device:
+                carried = policy(carried.to(policy_device)).to(env.device)
+            else:
+                carried = policy(carried)
+            step, carried = env.step_and_maybe_reset(carried)
+            frames.append(step)
+    return torch.stack(frames, dim=len(env.batch_size)), carried
 
 
 @dataclass
@@ -236,37 +289,61 @@ def _crossed(previous: int, now: int, every: int) -> bool:
 
 @dataclass
 class Run:
-    """Everything :func:`build_run` assembles for one training run."""
+    """Everything :func:`build_run` assembles for one training run; ``carried`` is the training env's next input."""
 
     cfg: DictConfig
     resolved: dict[str, Any]
     run_dir: Path
     device: torch.device
     env: TransformedEnv
+    eval_env: TransformedEnv | None
     algo: Algorithm
     replay_buffer: Any
     config_hash: str
+    frames_per_batch: int
+    random_until: int
+    carried: TensorDictBase | None = None
+
+    def close(self) -> None:
+        self.env.close()
+        if self.eval_env is not None:
+            self.eval_env.close()
 
 
 def build_run(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) -> Run:
-    """Apply the algo preset, validate, seed, and build the env stack, the algorithm and its replay buffer."""
-    cfg = apply_algo_preset(cfg)
-    validate_config(cfg)
+    """Seed, and build the env stacks, the algorithm and its replay buffer of a validated config
+    (:func:`tb3nav.platform.config.validate_run`). Nothing is written."""
     resolved = OmegaConf.to_container(cfg, resolve=True)
     device = resolve_device(cfg.train.device)
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
     seed_everything(cfg.seed)
     env = make_env_stack(cfg.env, seed=cfg.seed, env_factory=env_factory)
-    builder = resolve_callable(cfg.algo.builder)
-    algo = builder(cfg.algo, env, device)
-    if not isinstance(algo, Algorithm):
-        raise TypeError(f"algo.builder={cfg.algo.builder!r} returned {type(algo).__name__}, not an Algorithm")
+    algo = build_algorithm(cfg.algo, env, device)
     finish_env_stack(env, algo)
-    return Run(cfg, resolved, Path(cfg.run_dir), device, env, algo, algo.make_replay_buffer(), config_hash(resolved))
+    eval_env = None
+    if cfg.train.eval_every > 0 or cfg.train.final_eval:
+        eval_env = finish_env_stack(make_env_stack(cfg.env, seed=cfg.seed + EVAL_SEED_OFFSET,
+                                                   num_robots=cfg.train.eval_num_robots, env_factory=env_factory), algo)
+    num_robots = env.batch_size.numel()
+    frames_per_batch = math.ceil(cfg.train.frames_per_batch / num_robots) * num_robots
+    # Whole batches of random actions until the prefill is covered, as TorchRL's collectors count init_random_frames.
+    random_until = math.ceil(int(algo.prefill_steps) / frames_per_batch) * frames_per_batch
+    return Run(cfg, resolved, Path(cfg.run_dir), device, env, eval_env, algo, algo.make_replay_buffer(),
+               config_hash(resolved), frames_per_batch, random_until)
 
 
-def _checkpoint_state(run: Run, state: LoopState) -> dict[str, Any]:
+# ------------------------------------------------------------------------------------------------- checkpoints
+def _buffer_file(env_steps: int) -> str:
+    return f"replay_buffer-{env_steps:09d}.pt"
+
+
+def _env_state(env: TransformedEnv) -> dict[str, Any] | None:
+    save = getattr(env.base_env, "checkpoint_state", None)
+    return None if save is None else save()
+
+
+def _checkpoint_state(run: Run, state: LoopState, buffer_file: str | None) -> dict[str, Any]:
     return {
         "format": CHECKPOINT_FORMAT,
         "algo_name": run.cfg.algo.name,
@@ -275,17 +352,68 @@ def _checkpoint_state(run: Run, state: LoopState) -> dict[str, Any]:
         "loop": state.to_dict(),
         "algorithm": run.algo.state_dict(),
         "env_transforms": run.env.transform.state_dict(),  # e.g. an algorithm's observation normaliser
-        "rng": capture_rng(run.env),
+        "env": {"state": _env_state(run.env), "carried": run.carried},
+        "rng": capture_rng(),
+        "replay_buffer": buffer_file,
     }
 
 
 def _save_checkpoint(run: Run, state: LoopState, name: str = "last.pt") -> None:
+    """Save ``name``; for ``last.pt`` with ``train.checkpoint_replay_buffer``, first the replay buffer to a file named
+    by the env step, which ``last.pt`` then names. Older buffer files go only once the new ``last.pt`` is in place:
+    a kill, or a failing write, at any point leaves the previous pair whole."""
+    buffer_file = None
     if name == "last.pt" and run.cfg.train.checkpoint_replay_buffer:
-        # The buffer first: a kill between the two writes leaves a buffer newer than last.pt, which resume
-        # detects through the step recorded next to it.
-        buffer_state = compact_buffer_state(run.replay_buffer.state_dict())
-        atomic_torch_save({"env_steps": state.env_steps, "state": buffer_state}, run.run_dir / "replay_buffer.pt")
-    atomic_torch_save(_checkpoint_state(run, state), run.run_dir / name)
+        buffer_file = _buffer_file(state.env_steps)
+        atomic_torch_save({"format": BUFFER_FORMAT, "env_steps": state.env_steps,
+                           "state": compact_buffer_state(run.replay_buffer.state_dict())}, run.run_dir / buffer_file)
+    atomic_torch_save(_checkpoint_state(run, state, buffer_file), run.run_dir / name)
+    if name == "last.pt":
+        for old in run.run_dir.glob("replay_buffer*.pt"):
+            if old.name != buffer_file:
+                old.unlink(missing_ok=True)
+    state.last_checkpoint_step = state.env_steps if name == "last.pt" else state.last_checkpoint_step
+
+
+def _load_algorithm(run: Run, checkpoint: Mapping[str, Any], path: Path) -> None:
+    try:
+        run.algo.load_state_dict(checkpoint["algorithm"])
+        run.env.transform.load_state_dict(checkpoint["env_transforms"])
+    except Exception as error:
+        raise CheckpointError(f"checkpoint {path}: does not fit this algorithm ({one_line(error)[:160]}); give "
+                              "another run_dir") from error
+
+
+def _restore_stream(run: Run, checkpoint: Mapping[str, Any]) -> None:
+    """The env where the checkpoint left it, and the carried tensordict; an env without ``checkpoint_state`` (or a
+    checkpoint without it) restarts its episodes from a reset."""
+    saved = checkpoint.get("env") or {}
+    load = getattr(run.env.base_env, "load_checkpoint_state", None)
+    if saved.get("state") is not None and load is not None and saved.get("carried") is not None:
+        load(saved["state"])
+        run.carried = saved["carried"].to(run.env.device)
+    else:
+        log.warning("the env's state is not in the checkpoint: the episodes in flight restart from a reset")
+        run.carried = run.env.reset()
+
+
+def _restore_buffer(run: Run, checkpoint: Mapping[str, Any], state: LoopState, path: Path) -> None:
+    name = checkpoint.get("replay_buffer")
+    buffer_path = run.run_dir / name if name else None
+    if run.cfg.train.checkpoint_replay_buffer and buffer_path is not None and buffer_path.exists():
+        saved = torch.load(buffer_path, map_location="cpu", weights_only=False)
+        if saved["env_steps"] != state.env_steps:
+            raise CheckpointError(f"checkpoint {path}: {buffer_path.name} is at env step {saved['env_steps']}, "
+                                  f"last.pt at {state.env_steps}; delete both to start afresh")
+        try:
+            run.replay_buffer.load_state_dict(expand_buffer_state(saved["state"]))
+        except Exception as error:
+            raise CheckpointError(f"checkpoint {path}: {buffer_path.name} does not fit this run's replay buffer "
+                                  f"({one_line(error)[:160]}); delete it to refill the buffer") from error
+    else:
+        # No saved data: refill `prefill` env steps before the next update; the count then continues at the ratio.
+        state.learn_start_env_steps = max(state.learn_start_env_steps, state.env_steps + int(run.algo.prefill_steps))
+        state.learn_start_updates = state.updates
 
 
 def _resume(run: Run) -> LoopState | None:
@@ -294,46 +422,25 @@ def _resume(run: Run) -> LoopState | None:
     if not path.exists():
         return None
     if not run.cfg.train.resume:
-        raise CheckpointError(
-            f"{str(path)!r} exists but train.resume=false; use another run_dir (or delete it) to start afresh"
-        )
+        raise CheckpointError(f"checkpoint {path}: exists but train.resume=false; give another run_dir, or delete "
+                              "it to start afresh")
     checkpoint = load_checkpoint(path)  # on CPU: RNG states must stay CPU tensors; modules copy to their device
     added = check_compatible(checkpoint, algo_name=run.cfg.algo.name, config_hash=run.config_hash,
                              config=run.resolved, path=path, defaults=schema_defaults(run.cfg.algo.name))
     if added:
         log.info("%s predates the config fields %s; resuming with their defaults (what the code did then)",
                  path, ", ".join(added))
-    try:
-        run.algo.load_state_dict(checkpoint["algorithm"])
-    except Exception as error:
-        raise CheckpointError(f"checkpoint {str(path)!r} does not fit this algorithm: {error}") from error
-    try:
-        run.env.transform.load_state_dict(checkpoint["env_transforms"])
-    except Exception as error:
-        raise CheckpointError(f"checkpoint {str(path)!r}: env transforms do not match: {error}") from error
+    _load_algorithm(run, checkpoint, path)
     state = LoopState.from_dict(checkpoint["loop"])
-    restore_rng(checkpoint["rng"], run.env)
-    buffer_path = run.run_dir / "replay_buffer.pt"
-    prefill = int(run.algo.prefill_steps)
-    if run.cfg.train.checkpoint_replay_buffer and buffer_path.exists():
-        saved = torch.load(buffer_path, map_location="cpu", weights_only=False)
-        if saved["env_steps"] != state.env_steps:
-            raise CheckpointError(
-                f"{str(buffer_path)!r} is at env step {saved['env_steps']}, last.pt at {state.env_steps}"
-            )
-        try:
-            run.replay_buffer.load_state_dict(expand_buffer_state(saved["state"]))
-        except Exception as error:
-            raise CheckpointError(f"{str(buffer_path)!r} does not fit this run's replay buffer: {error}") from error
-    else:
-        # No saved data: refill `prefill` env steps before the next update; the count then continues at the ratio.
-        state.learn_start_env_steps = max(state.learn_start_env_steps, state.env_steps + prefill)
-        state.learn_start_updates = state.updates
+    _restore_buffer(run, checkpoint, state, path)
+    _restore_stream(run, checkpoint)
+    restore_rng(checkpoint["rng"])  # last: building and loading consumed random numbers the killed run did not
     return state
 
 
-def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: MetricLogger, *, final: bool) -> dict:
-    cfg = run.cfg
+# -------------------------------------------------------------------------------------------------- evaluation
+def _evaluate(run: Run, state: LoopState, logger: MetricLogger, *, final: bool) -> dict:
+    cfg, eval_env = run.cfg, run.eval_env
     eval_env.set_seed(cfg.seed + EVAL_SEED_OFFSET)  # the same episodes at every evaluation
     eval_env.transform.load_state_dict(run.env.transform.state_dict())  # the training env's normaliser statistics
     frames: list[np.ndarray] | None = [] if cfg.train.eval_gif else None
@@ -346,26 +453,34 @@ def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: Metr
     stem = run.run_dir / "eval" / f"step{state.env_steps:09d}"
     extra = {"env_steps": state.env_steps, "updates": state.updates, "wall_clock_s": state.elapsed_s}
     result.write(stem, extra=extra)
-    media = {}
-    if frames:
-        gif = save_gif(frames, stem.with_suffix(".gif"))
-        if logger.wandb_run is not None:
-            import wandb
-
-            media["eval/video"] = wandb.Video(str(gif), format="gif")
-    row = {"train/env_steps": state.env_steps, "train/updates": state.updates}
-    row.update({f"eval/{key}": value for key, value in summary.items() if value is not None})
-    row["time/eval_s"] = seconds
-    logger.log(row, media=media)
+    logger.log({"train/env_steps": state.env_steps, "train/updates": state.updates,
+                **{f"eval/{key}": value for key, value in summary.items() if value is not None},
+                "time/eval_s": seconds}, media=_eval_media(logger, frames, stem))
     state.last_eval = {**summary, **extra}
+    state.last_eval_step = state.env_steps
     if summary["success_rate"] > state.best_success_rate:
         state.best_success_rate = summary["success_rate"]
         _save_checkpoint(run, state, "best.pt")
     if final:
-        command = _invocation()
-        result.write(run.run_dir / "eval", extra={**extra, "command": command})
-    # what a user of ``make train`` sees without a terminal (no progress bar): every evaluation, on stdout and in
-    # train.log (Hydra's job logging)
+        result.write(run.run_dir / "eval", extra={**extra, "command": _invocation()})
+    _log_evaluation(run, state, summary, final, stem)
+    return summary
+
+
+def _eval_media(logger: MetricLogger, frames: list[np.ndarray] | None, stem: Path) -> dict[str, Any]:
+    if not frames:
+        return {}
+    gif = save_gif(frames, stem.with_suffix(".gif"))
+    if logger.wandb_run is None:
+        return {}
+    import wandb
+
+    return {"eval/video": wandb.Video(str(gif), format="gif")}
+
+
+def _log_evaluation(run: Run, state: LoopState, summary: Mapping[str, Any], final: bool, stem: Path) -> None:
+    """What a user of ``make train`` sees without a terminal (no progress bar): every evaluation, on stdout and in
+    ``train.log``."""
     steps_to_goal = summary["mean_steps_success"]
     log.info("%s at env step %d (%d updates, %.0f s): %d episodes, success %.0f %%, collision %.0f %%, "
              "timeout %.0f %%, mean steps to the goal %s; %s", "final evaluation" if final else "evaluation",
@@ -373,10 +488,9 @@ def _evaluate(run: Run, eval_env: TransformedEnv, state: LoopState, logger: Metr
              100 * summary["collision_rate"], 100 * summary["timeout_rate"],
              "-" if steps_to_goal is None else f"{steps_to_goal:.2f}",
              run.run_dir / "eval.json" if final else stem.with_suffix(".json"))
-    return summary
 
 
-def _finish_resumed_run(run: Run, eval_env: TransformedEnv, state: LoopState, logger: MetricLogger) -> None:
+def _finish_resumed_run(run: Run, state: LoopState, logger: MetricLogger) -> None:
     """A run resumed at (or past) its budget, e.g. stopped right after its last checkpoint or restarted with a
     smaller ``train.total_env_steps``, still gets its final ``eval.json``: the periodic evaluation of this very step
     when there is one (no second row for the same step in the metrics), a fresh evaluation otherwise."""
@@ -384,129 +498,137 @@ def _finish_resumed_run(run: Run, eval_env: TransformedEnv, state: LoopState, lo
     if state.last_eval_step == state.env_steps and periodic.with_suffix(".json").exists():
         record = json.loads(periodic.with_suffix(".json").read_text())
         record["command"] = _invocation()
-        (run.run_dir / "eval.json").write_text(json.dumps(record, indent=1))
-        shutil.copyfile(periodic.with_suffix(".csv"), run.run_dir / "eval.csv")
+        atomic_write_text(run.run_dir / "eval.json", json.dumps(record, indent=1))
+        atomic_write_text(run.run_dir / "eval.csv", periodic.with_suffix(".csv").read_text())
     else:
-        _evaluate(run, eval_env, state, logger, final=True)
+        _evaluate(run, state, logger, final=True)
+
+
+# -------------------------------------------------------------------------------------------------------- loop
+def _collect(run: Run, state: LoopState) -> TensorDictBase:
+    batch, run.carried = collect_batch(
+        run.env, run.algo.collect_policy, run.carried, run.frames_per_batch // run.env.batch_size.numel(),
+        random_actions=state.env_steps < run.random_until, policy_device=run.device)
+    steps = batch.numel()
+    state.env_steps += steps
+    state.window.env_steps += steps
+    state.batches += 1
+    state.episodes += state.window.add_batch(batch)
+    return batch
+
+
+def _learn(run: Run, state: LoopState, batch: TensorDictBase) -> None:
+    run.replay_buffer.extend(batch)
+    run.algo.on_collected(batch, state.env_steps)
+    for _ in range(state.updates_due(float(run.algo.updates_per_env_step))):
+        state.window.add_update(run.algo.update(run.replay_buffer.sample()))
+        state.updates += 1
+
+
+def _log_train_row(state: LoopState, logger: MetricLogger, progress) -> None:
+    row = {"train/env_steps": state.env_steps, "train/updates": state.updates, "train/episodes": state.episodes,
+           **state.window.row(), "time/elapsed_s": state.elapsed_s}
+    logger.log(row)
+    _update_progress(progress, state, row)
+    state.window = WindowStats()
+    state.last_log_step = state.env_steps
+
+
+def _train_iteration(run: Run, state: LoopState, logger: MetricLogger, progress) -> None:
+    """One batch: collect, learn, then log, evaluate and checkpoint where their intervals are crossed."""
+    cfg, previous = run.cfg.train, state.env_steps
+    started = time.perf_counter()
+    batch = _collect(run, state)
+    collected = time.perf_counter()
+    _learn(run, state, batch)
+    learned = time.perf_counter()
+    state.window.collect_s += collected - started
+    state.window.update_s += learned - collected
+    state.window.wall_s += learned - started
+    state.elapsed_s += learned - started
+    final = state.env_steps >= cfg.total_env_steps
+    if _crossed(previous, state.env_steps, run.cfg.logger.log_every) or final:
+        _log_train_row(state, logger, progress)
+    if run.eval_env is not None and (_crossed(previous, state.env_steps, cfg.eval_every) or (final and cfg.final_eval)):
+        _evaluate(run, state, logger, final=final)
+    state.elapsed_s += time.perf_counter() - learned  # evaluation time counts in the run's wall clock
+    if _crossed(previous, state.env_steps, cfg.checkpoint_every) or final:
+        _save_checkpoint(run, state)
+    if progress is not None:
+        progress.update(state.env_steps - progress.n)
+
+
+class _RunRecord:
+    """The files a started run keeps in its directory besides checkpoints: ``config.yaml``, ``train.log`` (every
+    log record of the run), the metric files and the wandb run. Entered only once the run directory is claimed and
+    the checkpoint (if any) restored, so a command that fails before leaves them as they were."""
+
+    def __init__(self, run: Run, state: LoopState, resumed: bool):
+        self.run, self.state, self.resumed = run, state, resumed
+        self.handler = logging.FileHandler(run.run_dir / "train.log")
+        self.handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+
+    def __enter__(self) -> MetricLogger:
+        run, state, cfg = self.run, self.state, self.run.cfg
+        logging.getLogger().addHandler(self.handler)
+        atomic_write_text(run.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(run.resolved)))
+        self.logger = MetricLogger(run.run_dir)
+        dropped = self.logger.truncate_after(state.env_steps)
+        if self.resumed:
+            log.info("resumed %s at env step %d (%d updates); dropped %d metric rows past it",
+                     run.run_dir, state.env_steps, state.updates, dropped)
+        if cfg.logger.wandb:
+            if not state.wandb_id:
+                state.wandb_id = secrets.token_hex(4)  # os.urandom: leaves the seeded RNGs untouched
+            self.logger.wandb_run = start_wandb(run.run_dir, run_id=state.wandb_id, name=cfg.run_name,
+                                                project=cfg.logger.project, mode=cfg.logger.wandb_mode,
+                                                config=run.resolved)
+        return self.logger
+
+    def __exit__(self, *exc_info) -> None:
+        self.logger.close()
+        logging.getLogger().removeHandler(self.handler)
+        self.handler.close()
+
+
+def _run_loop(run: Run, state: LoopState | None) -> LoopState:
+    resumed = state is not None
+    if state is None:
+        state = LoopState(learn_start_env_steps=int(run.algo.prefill_steps))
+        run.carried = run.env.reset()
+    total = int(run.cfg.train.total_env_steps)
+    with _RunRecord(run, state, resumed) as logger:
+        progress = _progress_bar(run.cfg, total, state.env_steps)
+        try:
+            while state.env_steps < total:
+                _train_iteration(run, state, logger, progress)
+            if run.eval_env is not None and run.cfg.train.final_eval and not (run.run_dir / "eval.json").exists():
+                _finish_resumed_run(run, state, logger)
+        finally:
+            if progress is not None:
+                progress.close()
+    return state
 
 
 def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) -> dict[str, Any]:
     """Run (or resume) the training run described by ``cfg``; returns the loop's final state as a dict
     (``env_steps``, ``updates``, ``episodes``, ``last_eval``, ...).
 
+    The config is validated before anything is built, and the run directory claimed (one run per directory) and
+    its checkpoint read before anything is written: a command that fails on either leaves no trace.
+
     Args:
         cfg: a composed config (see :mod:`tb3nav.platform.config`).
         env_factory: ``factory(options: dict, seed=...) -> EnvBase`` (default: ``tb3nav.envs.nav_env.make_env``).
     """
-    run = build_run(cfg, env_factory)
-    cfg = run.cfg
-    run.run_dir.mkdir(parents=True, exist_ok=True)
-    algo, env = run.algo, run.env
-
-    state = _resume(run)  # before anything is written: a mismatched checkpoint leaves the run dir untouched
-    (run.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(run.resolved)))
-    resumed = state is not None
-    if state is None:
-        state = LoopState(learn_start_env_steps=int(algo.prefill_steps))
-    logger = MetricLogger(run.run_dir)
-    dropped = logger.truncate_after(state.env_steps)
-    if resumed:
-        log.info("resumed %s at env step %d (%d updates); dropped %d metric rows past it",
-                 run.run_dir, state.env_steps, state.updates, dropped)
-    if cfg.logger.wandb:
-        if not state.wandb_id:
-            state.wandb_id = secrets.token_hex(4)  # os.urandom: leaves the seeded RNGs untouched
-        logger.wandb_run = start_wandb(run.run_dir, run_id=state.wandb_id, name=cfg.run_name,
-                                       project=cfg.logger.project, mode=cfg.logger.wandb_mode, config=run.resolved)
-
-    total = int(cfg.train.total_env_steps)
-    num_robots = env.batch_size[0]
-    frames_per_batch = math.ceil(cfg.train.frames_per_batch / num_robots) * num_robots
-    random_frames = max(0, int(algo.prefill_steps) - state.env_steps)
-    random_frames = math.ceil(random_frames / frames_per_batch) * frames_per_batch
-    eval_env = None
-    if cfg.train.eval_every > 0 or cfg.train.final_eval:
-        eval_env = make_env_stack(cfg.env, seed=cfg.seed + EVAL_SEED_OFFSET, num_robots=cfg.train.eval_num_robots,
-                                  env_factory=env_factory)
-        finish_env_stack(eval_env, algo)
-
-    progress = _progress_bar(cfg, total, state.env_steps)
-    collector = None
-    if state.env_steps < total:
-        collector = Collector(
-            env,
-            algo.collect_policy,
-            frames_per_batch=frames_per_batch,
-            total_frames=-1,
-            init_random_frames=random_frames or None,
-            exploration_type=ExplorationType.RANDOM,
-            policy_device=run.device,
-            env_device=env.device,
-            storing_device=env.device,
-            # The algorithm declares every transform it needs in env_transforms(); nothing is added behind it.
-            auto_register_policy_transforms=False,
-        )
-    ratio = float(algo.updates_per_env_step)
-    iterator = iter(collector) if collector is not None else iter(())
-    tick = time.perf_counter()
+    run = build_run(validate_run(cfg), env_factory)
     try:
-        while state.env_steps < total:
-            previous_steps = state.env_steps
-            batch = next(iterator)
-            collected_at = time.perf_counter()
-            state.window.collect_s += collected_at - tick
-            steps = batch.numel()
-            state.env_steps += steps
-            state.window.env_steps += steps
-            state.batches += 1
-            state.episodes += state.window.add_batch(batch)
-            run.replay_buffer.extend(batch)
-            algo.on_collected(batch, state.env_steps)
-
-            due = state.updates_due(ratio)
-            for _ in range(due):
-                state.window.add_update(algo.update(run.replay_buffer.sample()))
-                state.updates += 1
-            if due:
-                collector.update_policy_weights_()
-            now = time.perf_counter()
-            state.window.update_s += now - collected_at
-            state.window.wall_s += now - tick
-            state.elapsed_s += now - tick
-
-            final = state.env_steps >= total
-            if _crossed(previous_steps, state.env_steps, cfg.logger.log_every) or final:
-                row = {"train/env_steps": state.env_steps, "train/updates": state.updates,
-                       "train/episodes": state.episodes, **state.window.row(), "time/elapsed_s": state.elapsed_s}
-                logger.log(row)
-                _update_progress(progress, state, row)
-                state.window = WindowStats()
-                state.last_log_step = state.env_steps
-            if eval_env is not None and (_crossed(previous_steps, state.env_steps, cfg.train.eval_every)
-                                         or (final and cfg.train.final_eval)):
-                _evaluate(run, eval_env, state, logger, final=final)
-                state.last_eval_step = state.env_steps
-            evaluated = time.perf_counter()
-            state.elapsed_s += evaluated - now  # evaluation time counts in the run's wall clock
-            if _crossed(previous_steps, state.env_steps, cfg.train.checkpoint_every) or final:
-                _save_checkpoint(run, state)
-                state.last_checkpoint_step = state.env_steps
-            tick = time.perf_counter()  # evaluation and checkpoint time is not collection time
-            state.elapsed_s += tick - evaluated
-            if progress is not None:
-                progress.update(state.env_steps - progress.n)
-        if eval_env is not None and cfg.train.final_eval and not (run.run_dir / "eval.json").exists():
-            _finish_resumed_run(run, eval_env, state, logger)
+        with RunDirectory(run.run_dir) as claim:
+            state = _resume(run)
+            claim.start()
+            return _run_loop(run, state).to_dict()
     finally:
-        if collector is not None:
-            collector.shutdown(close_env=False)
-        if progress is not None:
-            progress.close()
-        logger.close()
-        env.close()
-        if eval_env is not None:
-            eval_env.close()
-    return state.to_dict()
+        run.close()
 
 
 def _progress_bar(cfg: DictConfig, total: int, initial: int):
@@ -534,17 +656,6 @@ def _update_progress(progress, state: LoopState, row: Mapping[str, Any]) -> None
     progress.set_postfix(postfix, refresh=False)
 
 
-def _typed_algo_config(algo_cfg: DictConfig) -> DictConfig:
-    """Re-attach the registered schema of a checkpoint's (plain) algo config, so builders see typed fields."""
-    from tb3nav.platform.config import ALGO_SCHEMAS, import_algorithm_modules
-
-    import_algorithm_modules()
-    schema = ALGO_SCHEMAS.get(algo_cfg.name)
-    if schema is None:
-        return algo_cfg
-    return OmegaConf.merge(OmegaConf.structured(schema), algo_cfg)
-
-
 @dataclass
 class RestoredRun:
     """What :func:`restore_checkpoint` rebuilds: the checkpoint's contents, its (resolved) config, a fresh env stack
@@ -569,25 +680,31 @@ def restore_checkpoint(
 
     ``env_overrides`` change the training env's options; ``seed`` defaults to the training seed +
     :data:`EVAL_SEED_OFFSET`. A checkpoint that does not fit the algorithm its config names raises
-    :class:`CheckpointError`. The caller closes ``env``.
+    :class:`CheckpointError`; an override the env does not have, a ConfigError. The caller closes ``env``.
     """
+    from tb3nav.envs.nav_env import NavEnvConfig
+
     path = Path(checkpoint)
     state = load_checkpoint(path)
     cfg = OmegaConf.create(state["config"])
     if env_overrides:
         cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
+    as_schema(cfg.env, NavEnvConfig, "env")
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
     torch_device = resolve_device(device)
     seed_everything(seed)
     env = make_env_stack(cfg.env, seed=seed, num_robots=num_robots)
-    algo = resolve_callable(cfg.algo.builder)(_typed_algo_config(cfg.algo), env, torch_device)
-    finish_env_stack(env, algo)
     try:
+        algo = build_algorithm(cfg.algo, env, torch_device)
+        finish_env_stack(env, algo)
         algo.load_state_dict(state["algorithm"])
         env.transform.load_state_dict(state["env_transforms"])
     except Exception as error:
         env.close()
-        raise CheckpointError(f"checkpoint {str(path)!r} does not fit its algorithm: {error}") from error
+        if isinstance(error, ConfigError):
+            raise
+        raise CheckpointError(f"checkpoint {path}: does not fit its algorithm ({one_line(error)[:160]}); give "
+                              "another checkpoint") from error
     return RestoredRun(state, cfg, env, algo, seed)
 
 

@@ -14,11 +14,14 @@ Example::
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
 from pathlib import Path
 from typing import Any, Mapping
+
+from tb3nav.platform.files import atomic_write_text
 
 __all__ = ["MetricLogger", "read_jsonl", "start_wandb", "STEP_KEY"]
 
@@ -53,57 +56,42 @@ def _scalar(value: Any) -> float | int | bool | str:
     return value
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 class MetricLogger:
     """Writes metric rows to ``metrics.jsonl`` and ``metrics.csv`` in ``run_dir`` and to an optional wandb run.
 
     Args:
-        run_dir: the run's directory (created if missing).
+        run_dir: the run's directory (must exist).
         wandb_run: a started ``wandb`` run (see :func:`start_wandb`) or ``None``.
 
-    The CSV header is the union of every key seen; a row bringing a new key rewrites the file (rows are few).
+    Each row rewrites both files atomically (:mod:`tb3nav.platform.files`): a run killed, or a disk filling up, in
+    the middle of a write leaves the previous files whole, and the rows are few (one per ``logger.log_every`` env
+    steps and per evaluation). The CSV header is the union of every key seen.
     """
 
     def __init__(self, run_dir: str | os.PathLike, wandb_run: Any = None):
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl_path = self.run_dir / "metrics.jsonl"
         self.csv_path = self.run_dir / "metrics.csv"
         self.wandb_run = wandb_run
         self.rows: list[dict[str, Any]] = read_jsonl(self.jsonl_path)
-        self._columns: list[str] = []
+
+    def _rewrite(self) -> None:
+        columns: dict[str, None] = {}
         for row in self.rows:
-            self._add_columns(row)
-        self._rewrite_csv()
-
-    def _add_columns(self, row: Mapping[str, Any]) -> bool:
-        new = [key for key in row if key not in self._columns]
-        self._columns.extend(new)
-        return bool(new)
-
-    def _rewrite_csv(self) -> None:
-        tmp = self.csv_path.with_name(self.csv_path.name + ".tmp")
-        with open(tmp, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=self._columns)
-            writer.writeheader()
-            writer.writerows(self.rows)
-        os.replace(tmp, self.csv_path)
+            columns.update(dict.fromkeys(row))
+        table = io.StringIO()
+        writer = csv.DictWriter(table, fieldnames=list(columns))
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write_text(self.jsonl_path, "".join(json.dumps(row) + "\n" for row in self.rows))
+        atomic_write_text(self.csv_path, table.getvalue())
 
     def truncate_after(self, env_steps: int) -> int:
         """Drop every row past ``env_steps`` (rows a killed run wrote after its last checkpoint); returns how many."""
         kept = [row for row in self.rows if row.get(STEP_KEY, 0) <= env_steps]
         dropped = len(self.rows) - len(kept)
         self.rows = kept
-        _atomic_write_text(self.jsonl_path, "".join(json.dumps(row) + "\n" for row in kept))
-        self._columns = []
-        for row in kept:
-            self._add_columns(row)
-        self._rewrite_csv()
+        self._rewrite()
         return dropped
 
     def log(self, metrics: Mapping[str, Any], media: Mapping[str, Any] | None = None) -> None:
@@ -112,15 +100,7 @@ class MetricLogger:
             raise ValueError(f"metrics row must hold {STEP_KEY!r}; got keys {sorted(metrics)}")
         row = {key: _scalar(value) for key, value in metrics.items()}
         self.rows.append(row)
-        with open(self.jsonl_path, "a") as handle:
-            handle.write(json.dumps(row) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-        if self._add_columns(row):
-            self._rewrite_csv()
-        else:
-            with open(self.csv_path, "a", newline="") as handle:
-                csv.DictWriter(handle, fieldnames=self._columns).writerow(row)
+        self._rewrite()
         if self.wandb_run is not None:
             self.wandb_run.log({**row, **(media or {})})
 

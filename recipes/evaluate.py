@@ -19,6 +19,8 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from tb3nav.platform.cli import user_errors
+from tb3nav.platform.config import as_schema, require, require_int
 from tb3nav.platform.loop import evaluate_checkpoint
 
 
@@ -47,12 +49,21 @@ class EvaluateConfig:
     gif: bool = False
     gif_frames: int = 300
 
+    def validate(self) -> "EvaluateConfig":
+        require_int("episodes", self.episodes, 1)
+        require_int("gif_frames", self.gif_frames, 1)
+        if self.num_robots is not None:
+            require_int("num_robots", self.num_robots, 1)
+        return self
+
 
 ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
 
 
 @hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="evaluate")
+@user_errors
 def _evaluate(cfg: DictConfig) -> None:
+    as_schema(cfg, EvaluateConfig)
     summary = evaluate_checkpoint(
         cfg.checkpoint,
         episodes=cfg.episodes,

@@ -17,16 +17,17 @@ import torch
 from hydra import compose, initialize_config_module
 from omegaconf import DictConfig
 
-from tb3nav.platform.config import apply_algo_preset, register_configs, resolve_callable
-from tb3nav.platform.loop import finish_env_stack, make_env_stack
+from tb3nav.platform.cli import user_errors
+from tb3nav.platform.config import register_configs, validate_run
+from tb3nav.platform.loop import build_algorithm, finish_env_stack, make_env_stack
 
 
 def count_parameters(cfg: DictConfig) -> dict:
     """``{"algo", "beams", "total", <part>: n, ...}`` from ``Algorithm.num_parameters()`` (one robot's env)."""
-    cfg = apply_algo_preset(cfg)
+    cfg = validate_run(cfg)
     env = make_env_stack(cfg.env, seed=cfg.seed, num_robots=1)
     try:
-        algo = resolve_callable(cfg.algo.builder)(cfg.algo, env, torch.device("cpu"))
+        algo = build_algorithm(cfg.algo, env, torch.device("cpu"))
         finish_env_stack(env, algo)
         counts = dict(algo.num_parameters())
     finally:
@@ -36,6 +37,7 @@ def count_parameters(cfg: DictConfig) -> dict:
     return {"algo": cfg.algo.name, "beams": cfg.env.beams, **counts}
 
 
+@user_errors
 def main(argv: list[str] | None = None) -> None:
     """Console entry point (``tb3nav-params``): Hydra overrides as arguments."""
     register_configs()

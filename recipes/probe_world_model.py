@@ -23,6 +23,10 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
+from tb3nav.platform.checkpoint import CheckpointError
+from tb3nav.platform.cli import user_errors
+from tb3nav.platform.config import as_schema, require, require_int
+from tb3nav.platform.files import atomic_write_text
 from tb3nav.platform.loop import restore_checkpoint
 
 POLICIES = ("collect", "eval")
@@ -50,6 +54,12 @@ class ProbeConfig:
     device: str = "cpu"
     out: Optional[str] = None
 
+    def validate(self) -> "ProbeConfig":
+        require(self.policy in POLICIES, "policy", self.policy, f"allowed values are {', '.join(POLICIES)}")
+        for name in ("steps", "num_robots"):
+            require_int(name, getattr(self, name), 2)
+        return self
+
 
 ConfigStore.instance().store(name="probe_schema", node=ProbeConfig)
 
@@ -70,17 +80,14 @@ def observation_parts(env) -> dict[str, slice]:
 def probe(checkpoint: str | Path, *, steps: int = 64, num_robots: int = 16, seed: int | None = None,
           policy: str = "collect", device: str = "cpu", out: str | Path | None = None) -> dict:
     """Run the probe (see the module docstring); returns the report and writes it as JSON."""
-    if policy not in POLICIES:
-        raise ValueError(f"policy: {policy!r} is not one of {', '.join(map(repr, POLICIES))}")
-    for name, value in (("steps", steps), ("num_robots", num_robots)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-            raise ValueError(f"{name}: must be an int >= 2, got {value!r}")
+    as_schema(ProbeConfig(checkpoint=str(checkpoint), steps=steps, num_robots=num_robots, seed=seed, policy=policy,
+                          device=device, out=None if out is None else str(out)), ProbeConfig)
     restored = restore_checkpoint(checkpoint, num_robots=num_robots, seed=seed, device=device)
     env, algo = restored.env, restored.algo
     try:
         if not hasattr(algo, "probe_world_model"):
-            raise ValueError(f"checkpoint {str(checkpoint)!r}: algorithm {restored.cfg.algo.name!r} has no world model "
-                             "to probe (DreamerV3 presets only)")
+            raise CheckpointError(f"checkpoint {checkpoint}: algorithm {restored.cfg.algo.name!r} has no world model to "
+                                  "probe; give a DreamerV3 checkpoint")
         actor = algo.collect_policy if policy == "collect" else algo.eval_policy
         with torch.no_grad():
             sequences = env.rollout(steps, actor, break_when_any_done=False)
@@ -91,12 +98,13 @@ def probe(checkpoint: str | Path, *, steps: int = 64, num_robots: int = 16, seed
     out_path = Path(out) if out is not None else path.parent / f"probe_{path.stem}.json"
     report = {"checkpoint": str(path), "env_steps": restored.state["loop"]["env_steps"],
               "updates": restored.state["loop"].get("updates"), "policy": policy, "seed": restored.seed, **report}
-    out_path.write_text(json.dumps(report, indent=1) + "\n")
+    atomic_write_text(out_path, json.dumps(report, indent=1) + "\n")
     report["json"] = str(out_path)
     return report
 
 
 @hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="probe")
+@user_errors
 def _probe(cfg: DictConfig) -> None:
     report = probe(cfg.checkpoint, steps=cfg.steps, num_robots=cfg.num_robots, seed=cfg.seed, policy=cfg.policy,
                    device=cfg.device, out=cfg.out)

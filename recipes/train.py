@@ -6,7 +6,8 @@
     python -m tb3nav.recipes.train algo=sac experiment=paper            # the study code's 0.1 m/s, 0.2 rad/s
 
 The run directory is ``runs/<algo>/stage<k>-beams<b>-seed<s>`` (``run_dir=...`` to change it); running the same
-command again resumes it from its last checkpoint. ``--cfg job`` prints the composed config.
+command again resumes it from its last checkpoint. ``--cfg job`` prints the composed config. A user error (a config
+value, a checkpoint, a run directory in use, ...) prints one line and exits with status 2, writing nothing.
 """
 
 from __future__ import annotations
@@ -14,11 +15,13 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from tb3nav.platform.cli import user_errors
 from tb3nav.platform.config import register_configs
 from tb3nav.platform.loop import train
 
 
 @hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="config")
+@user_errors
 def _train(cfg: DictConfig) -> None:
     train(cfg)
 

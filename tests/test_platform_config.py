@@ -10,12 +10,16 @@ from omegaconf import OmegaConf
 
 from conftest import LINEAR_STEERING_CFG, compose_config
 from tb3nav.platform.config import (
+    ALGO_SCHEMAS,
+    ConfigError,
+    LoggerConfig,
+    TrainConfig,
     apply_algo_preset,
+    as_schema,
     config_hash,
-    import_algorithm_modules,
     resolve_callable,
     schema_defaults,
-    validate_config,
+    validate_run,
 )
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -75,17 +79,17 @@ def test_wrong_field_or_type_names_the_field():
         ("train.checkpoint_every=-1", "train.checkpoint_every"),
     ],
 )
-def test_bad_values_are_value_errors_naming_the_field(override, field):
+def test_bad_values_are_config_errors_naming_the_field(override, field):
     cfg = compose_config([override], algo=LINEAR_STEERING_CFG)
-    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
-        validate_config(cfg)
+    with pytest.raises(ConfigError, match="^" + field.replace(".", r"\.") + ": .* is not allowed; "):
+        validate_run(cfg)
 
 
 def test_algo_preset_merges_and_unknown_preset_lists_choices():
     cfg = compose_config(["train.algo_preset=debug"], algo=LINEAR_STEERING_CFG)
     assert apply_algo_preset(cfg).algo.batch_size == LINEAR_STEERING_CFG["presets"]["debug"]["batch_size"]
     cfg = compose_config(["train.algo_preset=huge"], algo=LINEAR_STEERING_CFG)
-    with pytest.raises(ValueError, match=r"huge.*choices: \['debug'\]"):
+    with pytest.raises(ConfigError, match=r"train.algo_preset: 'huge' is not allowed; .* are debug"):
         apply_algo_preset(cfg)
 
 
@@ -96,12 +100,44 @@ def test_builder_path_errors_name_the_field():
         resolve_callable("tb3nav.platform.config:nothing")
 
 
-def test_missing_algorithm_module_is_skipped_but_a_broken_one_raises(tmp_path, monkeypatch):
-    assert import_algorithm_modules(["tb3nav.modules.does_not_exist"]) == []
-    (tmp_path / "broken_algo_module.py").write_text("import a_package_that_is_not_installed\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    with pytest.raises(ModuleNotFoundError, match="a_package_that_is_not_installed"):
-        import_algorithm_modules(["broken_algo_module"])
+def test_one_converter_takes_a_dictconfig_a_mapping_or_the_dataclass_and_validates():
+    train = as_schema({"total_env_steps": 7}, TrainConfig, "train")
+    assert isinstance(train, TrainConfig) and train.total_env_steps == 7 and train.frames_per_batch == 64
+    assert as_schema(OmegaConf.create({"wandb": False}), LoggerConfig).wandb is False
+    assert as_schema(TrainConfig(threads=1), TrainConfig).threads == 1
+    with pytest.raises(ConfigError, match=r"^train\.total_env_steps: -1 is not allowed; it must be an integer >= 1$"):
+        as_schema(TrainConfig(total_env_steps=-1), TrainConfig)
+    with pytest.raises(ConfigError, match=r"^train\.no_such: unknown train field; the fields of TrainConfig are "):
+        as_schema({"no_such": 1}, TrainConfig, "train")
+    with pytest.raises(ConfigError, match=r"^train\.threads: .*; see TrainConfig"):
+        as_schema({"threads": "many"}, TrainConfig, "train")
+
+
+@pytest.mark.parametrize("override, message", [
+    ("env.stage=7", "env.stage: unknown stage '7'; known stages are 1, 2, 3, 4, 5, 6"),
+    ("env.beams=-3", "env.beams: -3 is not one of 10, 360"),
+    ("train.total_env_steps=-1", "train.total_env_steps: -1 is not allowed; it must be an integer >= 1"),
+    ("algo.tau=0", "algo.tau: 0.0 is not allowed; it must be in (0, 1]"),
+])
+def test_validate_run_checks_every_section_with_its_schema(override, message):
+    with pytest.raises(ConfigError) as error:
+        validate_run(compose_config(["algo=td3", override]))
+    assert str(error.value) == message
+
+
+def test_every_algo_schema_is_registered_explicitly_and_the_yaml_holds_only_differences():
+    from dataclasses import asdict
+
+    assert set(ALGO_SCHEMAS) == {"sac", "td3", "ddpg", "dreamerv3"}
+    for path in sorted((CONF / "algo").glob("*.yaml")):
+        raw = OmegaConf.to_container(OmegaConf.load(path))
+        schema = ALGO_SCHEMAS.get(path.stem)
+        if schema is None:  # a file extending another algorithm's file (dreamerv3_small): differs from that file
+            continue
+        defaults = asdict(schema())
+        same = [key for key, value in raw.items() if key != "defaults" and defaults.get(key) == value]
+        assert same == [], f"{path.name} repeats schema defaults {same}"
+    assert compose_config(["algo=ddpg"]).algo.exploration.kind == "ou"
 
 
 def test_config_hash_ignores_budget_and_logging_but_not_hyperparameters():

@@ -143,7 +143,7 @@ def test_bad_or_foreign_checkpoint_is_a_clear_error(tmp_path, linear_cfg):
     _run(tmp_path, linear_cfg, "train.total_env_steps=128", "train.eval_every=0", "train.final_eval=false")
     with pytest.raises(CheckpointError, match=r"another config.*lr"):
         _run(tmp_path, linear_cfg, algo_extra={"lr": 0.01})
-    with pytest.raises(CheckpointError, match="algo 'linear_steering'.*this run is algo 'other'"):
+    with pytest.raises(CheckpointError, match="written by algo 'linear_steering', this command runs algo 'other'"):
         _run(tmp_path, linear_cfg, algo_extra={"name": "other"})
     with pytest.raises(CheckpointError, match="train.resume=false"):
         _run(tmp_path, linear_cfg, "train.resume=false")

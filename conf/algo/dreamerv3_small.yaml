@@ -1,9 +1,6 @@
-# DreamerV3 for CPU work: the study's preset with smaller networks, sized for the ~1 update/s a 2-core CPU gives
-# (results/bench_learner.json), so for a budget of ~1,000-3,000 updates instead of DreamerV3's 10^5-10^6.
-# Measured on stage 1 at 360 beams (results/dreamerv3/variants/README.md): with the study's learning rates and their
-# 1,000-update warm-up the world model stays poor in such a budget (scan R^2 -1.6; 38 % success at best after 908
-# updates); the rates below without the replay and decoder fixes collapsed (14 %, then 4 %); all of it together
-# reached 100 % after 570 updates (5,056 env steps) and 100 % at 20k env steps in 3 of 3 seeds.
+# DreamerV3 for CPU work: the study's preset with smaller networks, for a budget of ~1,000-3,000 updates instead of
+# DreamerV3's 10^5-10^6 (a 2-core CPU gives about one update per second: results/bench_learner.json). The choices
+# below and the runs behind them: results/dreamerv3/variants/README.md.
 defaults:
   - dreamerv3
   - _self_
@@ -23,23 +20,22 @@ actor_layers: 2
 actor_units: 128
 critic_layers: 2
 critic_units: 128
-# Learning rates near DreamerV2's DMC setting (Hafner et al. 2021: model 3e-4, actor and critic 8e-5; V1: 6e-4 and
-# 8e-5) instead of V3's 1e-4 / 3e-5, which assume 10^5+ updates; no warm-up (V3's 1,000 updates would span the
-# whole CPU run).
+# Learning rates near DreamerV2's DMC setting (Hafner et al. 2021: model 3e-4, actor and critic 8e-5) instead of
+# V3's 1e-4 / 3e-5, which assume 10^5+ updates; no warm-up (V3's 1,000 updates would span the whole CPU run).
 model_lr: 3.0e-4
 actor_lr: 1.0e-4
 critic_lr: 1.0e-4
 lr_warmup_steps: 0
-# 16 x 32 slices (V3: 16 x 64): half the cost per update (0.66 against 1.38 s, measured), twice the updates for the
-# same replayed transitions; 32 steps still cover a goal approach (~40 steps) with the 15-step imagination.
+# 16 x 32 slices (V3: 16 x 64): half the cost per update, twice the updates for the same replayed transitions; 32
+# steps still cover a goal approach with the 15-step imagination.
 seq_len: 32
-# 64 replayed steps per env step = one 16 x 32 update every 8 env steps (the study: 512, one update per 2 steps).
+# 64 replayed steps per env step = one 16 x 32 update every 8 env steps (V3: 512, one update per 2 steps).
 train_ratio: 64
 replay_capacity: 200000
-# A quarter of each batch's slices around a stored goal reward (SequenceReplayBuffer): the +100 events are ~0.1 % of
-# the early transitions, too rare for the reward head to learn in 1,000 updates from uniform slices.
+# A quarter of each batch's slices around a stored goal reward (SequenceReplayBuffer): the +100 events are too rare
+# early on for the reward head to learn from uniform slices within ~1,000 updates.
 reward_replay_fraction: 0.25
 # The goal's 2 values x 100 against the 360 scan values in the decoder loss, so that the latent keeps the goal
-# (tb3nav-probe: goal-angle R^2 0.03 without, 0.96-0.99 with).
+# (tb3nav-probe measures it: the goal-angle R^2 of the latent).
 reco_part_weights:
   goal: 100.0

@@ -161,12 +161,7 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     cudagraph: bool = False
     rssm_scan_unroll: int = 8
     mixed_precision: bool = False
-    #: ``debug``: a world model and a replay small enough for a whole CI run in seconds (``train.algo_preset=debug``).
-    presets: dict[str, Any] = field(default_factory=lambda: {"debug": {
-        "deter": 16, "hidden": 16, "stoch": 4, "classes": 4, "encoder_layers": 1, "encoder_units": 32,
-        "decoder_layers": 1, "decoder_units": 32, "head_layers": 1, "head_units": 16, "actor_layers": 1,
-        "actor_units": 16, "critic_layers": 1, "critic_units": 16, "imagination_horizon": 4, "batch_size": 4,
-        "seq_len": 8, "train_ratio": 8, "replay_capacity": 4096, "prefill_steps": 16, "lr_warmup_steps": 0}})
+    presets: dict[str, Any] = field(default_factory=dict)
 
     def sizes(self) -> WorldModelSizes:
         """The world-model sizes of this config."""

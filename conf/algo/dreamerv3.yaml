@@ -1,6 +1,30 @@
 # DreamerV3 with an MLP (VAE-style) LIDAR encoder, the study's preset: every value is the schema's default
-# (tb3nav.modules.dreamer.DreamerV3Config; its `presets.debug` shrinks everything for CI). Evaluation every 5,000 env
+# (tb3nav.modules.dreamer.DreamerV3Config), plus a `debug` preset that shrinks everything for CI. Evaluation every 5,000 env
 # steps on 100 episodes with the policy's mode is an *experiment* setting (conf/experiment/), not an algorithm field.
 defaults:
   - dreamerv3_schema
   - _self_
+
+presets:
+  debug:  # a world model and a replay small enough for a whole CI run in seconds (train.algo_preset=debug)
+    deter: 16
+    hidden: 16
+    stoch: 4
+    classes: 4
+    encoder_layers: 1
+    encoder_units: 32
+    decoder_layers: 1
+    decoder_units: 32
+    head_layers: 1
+    head_units: 16
+    actor_layers: 1
+    actor_units: 16
+    critic_layers: 1
+    critic_units: 16
+    imagination_horizon: 4
+    batch_size: 4
+    seq_len: 8
+    train_ratio: 8
+    replay_capacity: 4096
+    prefill_steps: 16
+    lr_warmup_steps: 0

@@ -27,7 +27,7 @@ class RunDirError(UserError):
 
 
 def _create_dirs(path: Path) -> list[Path]:
-    """``mkdir -p path``; returns the directories it created, deepest last."""
+    """``mkdir -p path``; returns the directories it created, deepest first."""
     missing = []
     current = path
     while not current.exists():
@@ -41,7 +41,7 @@ def _create_dirs(path: Path) -> list[Path]:
         except OSError as error:
             raise RunDirError(f"run_dir {path}: cannot create {directory} ({error.strerror}); give a writable "
                               "runs_root or run_dir") from None
-    return list(reversed(missing))
+    return missing
 
 
 def _lock_holder(fd: int) -> str:

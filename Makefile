@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all chaos bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -43,3 +43,7 @@ demo: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+## Exact resume under SIGKILL: a TD3 and a DreamerV3 debug run killed at 20 random moments each -> results/chaos.json
+chaos: $(STAMP)
+	$(PY) -m benchmarks.chaos $(ARGS)

@@ -248,8 +248,8 @@ def register_configs() -> None:
         store.store(group="algo", name=f"{name}_schema", node=schema)
 
 
-def _one_line(error: Exception) -> str:
-    """An omegaconf error's first line names the key and the problem; the rest is its object dump."""
+def _first_line(error: Exception) -> str:
+    """An omegaconf error's first line names the key and the problem; the rest is a dump of the objects involved."""
     return " ".join(str(error).splitlines()[:1]).strip() or type(error).__name__
 
 
@@ -268,8 +268,9 @@ def as_schema(cfg: Any, schema: type, section: str = "") -> Any:
                 raise ConfigError(f"{section or 'config'}: a {type(cfg).__name__} is not allowed; "
                                   f"give a {schema.__name__}, a DictConfig or a mapping")
             typed = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), cfg))
-        validate = getattr(typed, "validate", None)
-        return validate() or typed if validate is not None else typed
+        if hasattr(typed, "validate"):
+            typed.validate()
+        return typed
     except ConfigError:
         raise
     except ConfigKeyError as error:
@@ -280,9 +281,9 @@ def as_schema(cfg: Any, schema: type, section: str = "") -> Any:
     except OmegaConfBaseException as error:
         key = getattr(error, "full_key", None)
         where = f"{section}.{key}" if section and key else (key or section or "config")
-        raise ConfigError(f"{where}: {_one_line(error)}; see {schema.__name__} for the fields and types") from error
+        raise ConfigError(f"{where}: {_first_line(error)}; see {schema.__name__} for the fields and types") from error
     except ValueError as error:
-        raise ConfigError(_one_line(error)) from error
+        raise ConfigError(_first_line(error)) from error
 
 
 def resolve_callable(path: str, field_name: str = "algo.builder") -> Callable:
@@ -317,7 +318,7 @@ def apply_algo_preset(cfg: DictConfig) -> DictConfig:
     try:
         cfg.algo = OmegaConf.merge(cfg.algo, overrides)
     except OmegaConfBaseException as error:
-        raise ConfigError(f"algo.presets.{preset}: {_one_line(error)}; a preset may set only fields of the algo "
+        raise ConfigError(f"algo.presets.{preset}: {_first_line(error)}; a preset may set only fields of the algo "
                           "schema") from error
     return cfg
 
@@ -341,7 +342,7 @@ def validate_run(cfg: DictConfig) -> DictConfig:
     try:
         OmegaConf.resolve(OmegaConf.create(OmegaConf.to_container(cfg, resolve=False)))
     except OmegaConfBaseException as error:
-        raise ConfigError(f"{getattr(error, 'full_key', 'config')}: {_one_line(error)}; fix the interpolation") \
+        raise ConfigError(f"{getattr(error, 'full_key', 'config')}: {_first_line(error)}; fix the interpolation") \
             from error
     return cfg
 

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all report bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all report chaos bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -48,3 +48,7 @@ demo: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+## Exact resume under SIGKILL: a TD3 and a DreamerV3 debug run killed at 20 random moments each -> results/chaos.json
+chaos: $(STAMP)
+	$(PY) -m benchmarks.chaos $(ARGS)

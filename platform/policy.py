@@ -1,0 +1,178 @@
+"""The small policy checkpoint: the networks needed to act, without optimisers, target networks or replay.
+
+A training checkpoint (``last.pt``, ``best.pt``) holds everything a run needs to resume: for DreamerV3's study
+preset that is the decoder, the heads, the critic, their optimiser moments and every RNG. Acting needs only what
+``Algorithm.eval_policy`` reads. ``policy.pt`` is one ``torch.save`` dict::
+
+    format          POLICY_FORMAT
+    algo_name       cfg.algo.name
+    config          the run's resolved config (rebuilds the env and the algorithm through its builder)
+    eval_policy     Algorithm.eval_policy.state_dict() (an nn.Module state dict: tensors only)
+    env_transforms  the env transforms' state (e.g. an algorithm's observation normaliser)
+    code            {"commit", "dirty"} of the code that wrote this file
+    source          {"path", "sha256", "env_steps", "code"} of the training checkpoint it came from
+
+:func:`restore_policy` reads either kind of file and returns the env and the algorithm, ready to act.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import TransformedEnv
+
+from tb3nav.platform.algorithm import Algorithm
+from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save
+from tb3nav.platform.config import resolve_callable
+from tb3nav.platform.loop import (
+    EVAL_SEED_OFFSET,
+    _typed_algo_config,
+    finish_env_stack,
+    make_env_stack,
+    resolve_device,
+    restore_checkpoint,
+    seed_everything,
+)
+
+__all__ = ["POLICY_FORMAT", "POLICY_NAME", "MAX_POLICY_BYTES", "RestoredPolicy", "code_version", "file_sha256",
+           "find_policy_source", "restore_policy", "save_policy"]
+
+POLICY_FORMAT = "tb3nav-policy-v1"
+#: The small checkpoint's file name inside a run or results folder.
+POLICY_NAME = "policy.pt"
+#: The budget of a policy file (issue 17: at most 20 MB); DreamerV3's study preset at 360 beams is about 9 MB.
+MAX_POLICY_BYTES = 20 * 1024 * 1024
+#: What a folder is searched for, in this order: a small policy, the best evaluation, the last checkpoint.
+_SOURCES = (POLICY_NAME, "best.pt", "last.pt")
+
+
+def code_version(root: str | Path | None = None) -> dict[str, Any]:
+    """``{"commit": <sha> | None, "dirty": bool | None}`` of the git tree holding this package (``None`` outside
+    git or without a ``git`` command). ``dirty``: tracked files differ from the commit."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout if done.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": commit.strip() if commit else None, "dirty": bool(status.strip()) if status is not None else None}
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def find_policy_source(path: str | Path) -> Path:
+    """``path`` itself if it is a file; in a run or results folder, its ``policy.pt``, else ``best.pt``, else
+    ``last.pt``. A missing path is a :class:`CheckpointError` naming what was looked for."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if path.is_dir():
+        for name in _SOURCES:
+            if (path / name).is_file():
+                return path / name
+        raise CheckpointError(f"checkpoint {str(path)!r}: the folder holds none of {', '.join(_SOURCES)}; "
+                              "give a run directory, a results folder or a checkpoint file")
+    raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+
+
+@dataclass
+class RestoredPolicy:
+    """What :func:`restore_policy` rebuilds: a fresh env stack with the algorithm's transforms, the algorithm (only
+    its acting networks hold trained weights when read from a policy file), the run's config, the env seed and the
+    file's metadata (``code``, ``source``; empty for a training checkpoint)."""
+
+    cfg: DictConfig
+    env: TransformedEnv
+    algo: Algorithm
+    seed: int
+    path: Path
+    metadata: dict[str, Any]
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)  # our own files (configs are plain dicts)
+    except Exception as error:
+        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or unreadable ({type(error).__name__}: "
+                              f"{error})") from error
+    found = state.get("format") if isinstance(state, dict) else type(state).__name__
+    if found not in (POLICY_FORMAT, CHECKPOINT_FORMAT):
+        raise CheckpointError(f"checkpoint {str(path)!r} has format {found!r}, expected {POLICY_FORMAT!r} or "
+                              f"{CHECKPOINT_FORMAT!r}")
+    return state
+
+
+def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int | None = None,
+                   env_overrides: Mapping[str, Any] | None = None, device: str = "cpu") -> RestoredPolicy:
+    """Rebuild the env and the algorithm of a policy file, a training checkpoint, or a folder holding either (see
+    :func:`find_policy_source`). ``seed`` defaults to the training seed + ``EVAL_SEED_OFFSET`` (the training run's
+    evaluation episodes); ``env_overrides`` change the training env's options. The caller closes ``env``."""
+    path = find_policy_source(path)
+    state = _read(path)
+    if state["format"] == CHECKPOINT_FORMAT:
+        run = restore_checkpoint(path, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
+        return RestoredPolicy(run.cfg, run.env, run.algo, run.seed, path, {})
+    cfg = OmegaConf.create(state["config"])
+    if env_overrides:
+        cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
+    seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
+    seed_everything(seed)
+    env = make_env_stack(cfg.env, seed=seed, num_robots=num_robots)
+    algo = resolve_callable(cfg.algo.builder)(_typed_algo_config(cfg.algo), env, resolve_device(device))
+    finish_env_stack(env, algo)
+    try:
+        algo.eval_policy.load_state_dict(state["eval_policy"])
+        env.transform.load_state_dict(state["env_transforms"])
+    except Exception as error:
+        env.close()
+        raise CheckpointError(f"policy {str(path)!r} does not fit its algorithm {cfg.algo.name!r}: {error}") from error
+    return RestoredPolicy(cfg, env, algo, seed, path, {"code": state["code"], "source": state["source"]})
+
+
+def save_policy(checkpoint: str | Path, out: str | Path | None = None) -> Path:
+    """Write the small policy checkpoint of a training checkpoint (or of a run folder's ``best.pt``/``last.pt``)
+    to ``out`` (default: ``policy.pt`` next to it). Returns the path written; nothing is written on an error."""
+    source = find_policy_source(checkpoint)
+    state = _read(source)
+    if state["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {str(source)!r} is already a policy file; give a last.pt or best.pt")
+    restored = restore_checkpoint(source, num_robots=1)
+    try:
+        policy_state = {key: value.detach().cpu().clone()
+                        for key, value in restored.algo.eval_policy.state_dict().items()}
+        record = {
+            "format": POLICY_FORMAT,
+            "algo_name": state["algo_name"],
+            "config": state["config"],
+            "eval_policy": policy_state,
+            "env_transforms": state["env_transforms"],
+            "code": code_version(),
+            "source": {"path": str(source), "sha256": file_sha256(source),
+                       "env_steps": int(state["loop"]["env_steps"]), "code": state.get("code")},
+        }
+    finally:
+        restored.env.close()
+    out = Path(out) if out is not None else source.with_name(POLICY_NAME)
+    size = sum(t.numel() * t.element_size() for t in policy_state.values())
+    if size > MAX_POLICY_BYTES:
+        raise CheckpointError(f"policy of {str(source)!r}: {size / 2**20:.1f} MB of weights is over the "
+                              f"{MAX_POLICY_BYTES / 2**20:.0f} MB budget of a policy file")
+    atomic_torch_save(record, out)
+    return out

@@ -24,6 +24,7 @@ has no access to torch's generator, stays reproducible. Any other random call in
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from typing import Any
@@ -107,7 +108,10 @@ class DeployablePolicy(nn.Module):
         for key, width in self.state_layout.items():
             entries[key] = state[:, start:start + width]
             start += width
-        with set_exploration_type(ExplorationType.DETERMINISTIC), _DrawsFromInput(noise) as draws:
+        # Once the dry run of deployable_policy has shown that the policy draws nothing, the eager module skips the
+        # mode: it costs a Python call per torch op.
+        draws = _DrawsFromInput(noise) if noise is None or noise.shape[-1] else contextlib.nullcontext()
+        with set_exploration_type(ExplorationType.DETERMINISTIC), draws:
             out = self.policy(TensorDict(entries, batch_size=batch))
         action = torch.minimum(torch.maximum(out["action"], self.action_low), self.action_high)
         next_state = [out["next", key] for key in self.state_layout]

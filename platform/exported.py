@@ -29,7 +29,7 @@ from tb3nav.platform.deploy import DeployablePolicy, RecurrentPolicy
 from tb3nav.platform.evaluation import EvaluationResult, evaluate_policy
 from tb3nav.platform.loop import EVAL_SEED_OFFSET, finish_env_stack, make_env_stack, seed_everything
 
-__all__ = ["MANIFEST_FORMAT", "FORMATS", "ExportedPolicy", "RecordedSteps", "export_files", "manifest_of",
+__all__ = ["MANIFEST_FORMAT", "FORMATS", "ExportedPolicy", "PolicyController", "RecordedSteps", "export_files", "manifest_of",
            "record_steps", "action_differences", "evaluate_exported", "robot_inputs"]
 
 MANIFEST_FORMAT = "tb3nav-exported-policy-v1"
@@ -244,32 +244,61 @@ def action_differences(recorded: RecordedSteps, runner) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------------------------------------ closed loop
-class _ExportedRobots(TensorDictModuleBase):
-    """Drives every robot of ``env`` with an :class:`ExportedPolicy` from the robots' own sensor readings
-    (:func:`robot_inputs`), as a robot would: it remembers its previous action and latent state, and draws the
-    policy's uniforms from torch's global generator (the stream the eager policy draws from)."""
+class PolicyController:
+    """What a robot runs at every control step (the ROS 2 node of docs/deploy.md, and every robot of
+    :func:`evaluate_exported`): an :class:`ExportedPolicy` plus what it must remember between steps, the previous
+    action, the latent state and whether an episode just started. The policy's uniforms (recurrent policies) come
+    from torch's global generator, the stream the eager policy draws from.
 
-    def __init__(self, env: TransformedEnv, runner: ExportedPolicy):
-        super().__init__()
-        self.env, self.runner = env, runner
-        self.in_keys, self.out_keys = ["is_init"], ["action"]
-        n = env.batch_size[0]
-        self.prev = torch.zeros(n, 2)
-        self.state = runner.initial_state(n) if runner.recurrent else None
+    Example::
 
-    def forward(self, td: TensorDictBase) -> TensorDictBase:
-        n = td.batch_size[0]
-        is_init = td["is_init"].reshape(n, 1)
-        self.prev = torch.where(is_init, 0.0, self.prev)
-        inputs = robot_inputs(self.env, self.prev)
+        controller = PolicyController("policy.onnx")
+        linear, angular = controller.step(ranges, goal)[0]  # ranges [1, beams] m, goal [1, 2] (m, rad)
+        controller.reset()                                  # a new goal: a new episode
+    """
+
+    def __init__(self, path: str | Path, robots: int = 1):
+        self.policy = ExportedPolicy(path)
+        self.prev_action = torch.zeros(robots, 2)
+        self.first = torch.ones(robots, 1, dtype=torch.bool)
+        self.state = self.policy.initial_state(robots) if self.policy.recurrent else None
+
+    def reset(self, robots: torch.Tensor | None = None) -> None:
+        """Start a new episode for ``robots`` (an ``[R]`` or ``[R, 1]`` bool mask; all of them by default)."""
+        mask = torch.ones_like(self.first) if robots is None else robots.reshape(self.first.shape).bool()
+        self.prev_action = torch.where(mask, 0.0, self.prev_action)
+        self.first = self.first | mask
+
+    def step(self, ranges, goal) -> np.ndarray:
+        """``[R, 2]`` linear (m/s) and angular (rad/s) velocities from ``ranges`` ``[R, beams]`` (m) and ``goal``
+        ``[R, 2]`` (distance in m, angle in rad); the action itself is in :attr:`prev_action` afterwards."""
+        inputs = {"ranges": ranges, "goal": goal, "prev_action": self.prev_action}
         if self.state is not None:
-            noise = torch.rand(n, self.runner.recurrent["noise_size"])
-            inputs.update(is_init=is_init, state=self.state, noise=noise)
-        outputs = self.runner(**inputs)
+            noise = torch.rand(self.first.shape[0], self.policy.recurrent["noise_size"])
+            inputs.update(is_init=self.first, state=self.state, noise=noise)
+        outputs = self.policy(**inputs)
         if self.state is not None:
             self.state = outputs["next_state"]
-        self.prev = torch.from_numpy(outputs["action"])
-        td.set("action", self.prev.clone())
+        self.prev_action = torch.from_numpy(outputs["action"])
+        self.first = torch.zeros_like(self.first)
+        return outputs["velocity"]
+
+
+class _ExportedRobots(TensorDictModuleBase):
+    """Every robot of ``env`` driven by a :class:`PolicyController` from its own sensor readings
+    (:func:`robot_inputs`); an episode starts where the env's ``is_init`` says so."""
+
+    def __init__(self, env: TransformedEnv, path: str | Path):
+        super().__init__()
+        self.env, self.controller = env, PolicyController(path, robots=env.batch_size[0])
+        self.in_keys, self.out_keys = ["is_init"], ["action"]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        controller = self.controller
+        controller.reset(td["is_init"])
+        sensed = robot_inputs(self.env, controller.prev_action)
+        controller.step(sensed["ranges"], sensed["goal"])
+        td.set("action", controller.prev_action.clone())
         return td
 
 
@@ -280,8 +309,7 @@ def evaluate_exported(path: str | Path, *, episodes: int = 100, num_robots: int 
     ``seed`` (default: the training seed + ``EVAL_SEED_OFFSET``, as ``tb3nav-evaluate``) seeds the env and torch's
     global generator right before the first reset; an eager policy evaluated after the same ``seed_everything``
     drives the very same episodes."""
-    runner = ExportedPolicy(path)
-    cfg = OmegaConf.create(runner.manifest["config"])
+    cfg = OmegaConf.create(ExportedPolicy(path).manifest["config"])
     if env_overrides:
         cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
@@ -289,6 +317,6 @@ def evaluate_exported(path: str | Path, *, episodes: int = 100, num_robots: int 
     finish_env_stack(env, types.SimpleNamespace(env_transforms=lambda: [InitTracker()]))
     try:
         seed_everything(seed)
-        return evaluate_policy(env, _ExportedRobots(env, runner), episodes)
+        return evaluate_policy(env, _ExportedRobots(env, path), episodes)
     finally:
         env.close()

@@ -9,7 +9,10 @@ file and :func:`tb3nav.envs.laserscan.laserscan_to_ranges` is in the manifest.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import logging
 import math
 import types
 import warnings
@@ -105,8 +108,10 @@ def export_files(module: DeployablePolicy, out: str | Path, formats: tuple[str, 
                     traced = torch.jit.trace(program.module(), module.example_inputs(1), check_trace=False)
                     torch.jit.save(traced, str(tmp))
                 else:
-                    torch.onnx.export(program, example, str(tmp), dynamo=True, external_data=False, verbose=False,
-                                      input_names=list(module.input_names), output_names=list(module.output_names))
+                    with _quiet():
+                        torch.onnx.export(program, example, str(tmp), dynamo=True, external_data=False, verbose=False,
+                                          input_names=list(module.input_names),
+                                          output_names=list(module.output_names))
                 tmp.replace(path)
             finally:
                 tmp.unlink(missing_ok=True)
@@ -117,6 +122,22 @@ def export_files(module: DeployablePolicy, out: str | Path, formats: tuple[str, 
     tmp.replace(path)
     written["manifest"] = path
     return written
+
+
+@contextlib.contextmanager
+def _quiet():
+    """The ONNX exporter prints its progress and its graph optimiser logs every rewrite; a recipe's output is its
+    JSON summary, so both are held back (errors still raise)."""
+    loggers = [logging.getLogger(name) for name in ("torch.onnx", "onnxscript", "onnx_ir")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -208,7 +229,6 @@ def record_steps(env: TransformedEnv, policy: TensorDictModuleBase, module: Depl
     for step in range(math.ceil(count / num_robots)):
         if recurrent:
             is_init = td["is_init"].reshape(num_robots, 1)
-            prev = torch.where(is_init, 0.0, prev)
             state = torch.cat([td[key] for key in module.state_layout], -1)
         inputs = robot_inputs(env, prev)
         torch.manual_seed(seed + step)
@@ -221,7 +241,7 @@ def record_steps(env: TransformedEnv, policy: TensorDictModuleBase, module: Depl
             rows[name].append(inputs[name])
         actions.append(td["action"].clone())
         td, td_next = env.step_and_maybe_reset(td)
-        done = td["next", "done"].reshape(num_robots, 1)
+        done = td["next", "done"].reshape(num_robots, 1)  # those robots were reset: a new episode, no action yet
         prev = torch.where(done, 0.0, td["action"].clamp(module.action_low, module.action_high))
         td = td_next
     cut = slice(0, count)

@@ -71,11 +71,11 @@ def _validate(cfg: DictConfig) -> None:
 
 def export(cfg: DictConfig) -> dict:
     """Run the export of ``cfg`` (an :class:`ExportConfig`); returns the summary the CLI prints."""
+    _validate(cfg)  # before the heavy imports: a bad option fails at once
     from tb3nav.platform.deploy import deployable_policy
     from tb3nav.platform.exported import ExportedPolicy, action_differences, export_files, manifest_of, record_steps
     from tb3nav.platform.policy import code_version, file_sha256, find_policy_source, restore_policy
 
-    _validate(cfg)
     source = find_policy_source(cfg.checkpoint)
     restored = restore_policy(source, num_robots=cfg.parity_robots, seed=cfg.seed)
     try:

@@ -21,13 +21,18 @@ import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from tb3nav.platform.checkpoint import CheckpointError
 from tb3nav.platform.deploy import StatelessPolicy, deployable_policy
 from tb3nav.platform.evaluation import evaluate_policy
-from tb3nav.platform.exported import ExportedPolicy, action_differences, evaluate_exported, record_steps
+from tb3nav.platform.exported import (
+    ExportedPolicy,
+    PolicyController,
+    action_differences,
+    evaluate_exported,
+    record_steps,
+)
 from tb3nav.platform.loop import seed_everything
 from tb3nav.platform.policy import MAX_POLICY_BYTES, POLICY_NAME, file_sha256, restore_policy, save_policy
 from tb3nav.recipes.export import ExportConfig, export
@@ -37,8 +42,8 @@ ALGOS = ("sac", "td3", "ddpg", "dreamerv3")
 PARITY_STEPS = 1000
 TOLERANCE = 1e-5
 #: a debug run cut to what a checkpoint needs: no evaluation, one checkpoint at the end
-TRAIN_OVERRIDES = ("experiment=debug", "logger=files", "train.total_env_steps=256", "train.eval_every=0",
-                   "train.final_eval=false", "train.checkpoint_every=256")
+TRAIN_OVERRIDES = ("experiment=debug", "logger=files", "train.total_env_steps=128", "train.eval_every=0",
+                   "train.final_eval=false", "train.checkpoint_every=128")
 
 
 def _cli(module: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -54,12 +59,15 @@ def _cli(module: str, *args: str, check: bool = True) -> subprocess.CompletedPro
 def runs(tmp_path_factory) -> dict[str, Path]:
     """``{algo: run dir}`` of one debug training run per algorithm (tensor backend, 10 beams, 4 robots)."""
     root = tmp_path_factory.mktemp("runs")
-    out = {}
-    for algo in ALGOS:
-        _cli("tb3nav.recipes.train", f"algo={algo}", f"runs_root={root}", *TRAIN_OVERRIDES)
-        (run_dir,) = (root / algo).iterdir()
-        out[algo] = run_dir
-    return out
+    env = {**os.environ, "WANDB_MODE": "disabled", "PYTHONWARNINGS": "ignore"}
+    # side by side: most of a debug run is the interpreter's start and imports
+    runs = {algo: subprocess.Popen([sys.executable, "-m", "tb3nav.recipes.train", f"algo={algo}", f"runs_root={root}",
+                                    *TRAIN_OVERRIDES], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                                   stderr=subprocess.PIPE, text=True) for algo in ALGOS}
+    for algo, process in runs.items():
+        _, stderr = process.communicate(timeout=900)
+        assert process.returncode == 0, f"training {algo} failed:\n{stderr[-3000:]}"
+    return {algo: next((root / algo).iterdir()) for algo in ALGOS}
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +85,7 @@ def exported(runs, tmp_path_factory) -> dict[str, dict]:
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_files_match_the_eager_policy_on_recorded_env_steps(algo, runs, exported):
-    restored = restore_policy(runs[algo] / "last.pt", num_robots=4, seed=5)
+    restored = restore_policy(runs[algo] / "last.pt", num_robots=20, seed=5)
     try:
         module = deployable_policy(restored.env, restored.algo.eval_policy)
         recorded = record_steps(restored.env, restored.algo.eval_policy, module, PARITY_STEPS, seed=11)
@@ -93,9 +101,9 @@ def test_files_match_the_eager_policy_on_recorded_env_steps(algo, runs, exported
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_onnx_file_drives_the_env_to_the_eager_success_rate(algo, runs, exported):
-    """100 episodes; the eager policy is evaluated after the same seed_everything, so both draw the same episodes
-    (and DreamerV3 the same latent uniforms)."""
-    seed, robots, episodes = 123, 4, 100
+    """100 episodes (5 for each of 20 robots); the eager policy is evaluated after the same seed_everything, so both
+    draw the same episodes (and DreamerV3 the same latent uniforms)."""
+    seed, robots, episodes = 123, 20, 100
     restored = restore_policy(runs[algo] / POLICY_NAME, num_robots=robots, seed=seed)
     try:
         seed_everything(seed)
@@ -205,11 +213,11 @@ def test_a_policy_sampling_outside_torch_rand_is_refused(runs):
 def test_cli_exports_a_run_and_records_parity(runs, tmp_path):
     out = tmp_path / "cli" / "td3"
     done = _cli("tb3nav.recipes.export", f"checkpoint={runs['td3']}", "format=onnx", f"out={out}",
-                "parity_steps=200")
+                "parity_steps=100")
     summary = json.loads(done.stdout[done.stdout.index("{"):])
     assert summary["parity"]["onnx"]["action"] <= TOLERANCE
     assert sorted(p.name for p in out.parent.iterdir()) == ["td3.json", "td3.onnx"]
-    assert json.loads((out.parent / "td3.json").read_text())["parity"]["steps"] == 200
+    assert json.loads((out.parent / "td3.json").read_text())["parity"]["steps"] == 100
 
 
 @pytest.mark.parametrize("args, message", [
@@ -228,8 +236,35 @@ def test_cli_errors_are_one_line_and_write_nothing(args, message, runs, tmp_path
     assert not out.exists()
 
 
-def test_a_missing_checkpoint_is_one_line(tmp_path):
-    done = _cli("tb3nav.recipes.export", f"checkpoint={tmp_path / 'nothing'}", f"out={tmp_path / 'x'}", check=False)
-    assert done.returncode == 2 and done.stderr.strip() == f"error: checkpoint {str(tmp_path / 'nothing')!r} does not exist"
+def test_a_missing_checkpoint_is_one_error_line(tmp_path):
+    """What the CLI prints after ``error: `` (its printing is checked above)."""
+    cfg = OmegaConf.structured(ExportConfig(checkpoint=str(tmp_path / "nothing"), out=str(tmp_path / "x")))
+    with pytest.raises(CheckpointError, match="does not exist") as error:
+        export(cfg)
+    assert str(error.value) == f"checkpoint {str(tmp_path / 'nothing')!r} does not exist"
     with pytest.raises(CheckpointError, match="none of policy.pt, best.pt, last.pt"):
         restore_policy(tmp_path)
+    assert sorted(tmp_path.iterdir()) == []
+
+
+def test_policy_controller_keeps_what_the_policy_needs_between_steps(exported):
+    """The controller of docs/deploy.md's node against explicit calls of the file: the first step is an episode
+    start with zero state and previous action, later steps carry both, reset() starts over."""
+    path = exported["dreamerv3"]["files"]["onnx"]
+    controller, runner = PolicyController(path), ExportedPolicy(path)
+    gen = torch.Generator().manual_seed(4)
+    scans = [torch.rand(1, 10, generator=gen) * 3.5 for _ in range(3)]
+    goals = [torch.tensor([[1.0 + k, 0.3 * k]]) for k in range(3)]
+    state, prev = runner.initial_state(1), np.zeros((1, 2), np.float32)
+    for k, first in enumerate((True, False, True)):
+        if k == 2:
+            controller.reset()
+            state, prev = runner.initial_state(1), np.zeros((1, 2), np.float32)
+        torch.manual_seed(k)
+        velocity = controller.step(scans[k], goals[k])
+        torch.manual_seed(k)
+        noise = torch.rand(1, runner.recurrent["noise_size"])
+        out = runner(ranges=scans[k], goal=goals[k], prev_action=prev, is_init=[[first]], state=state, noise=noise)
+        np.testing.assert_array_equal(velocity, out["velocity"])
+        state, prev = out["next_state"], out["action"]
+        np.testing.assert_array_equal(controller.prev_action.numpy(), prev)

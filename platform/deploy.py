@@ -66,7 +66,8 @@ class _DrawsFromInput(TorchFunctionMode):
         if func is not torch.rand:
             raise RuntimeError(f"a deployed policy may sample only with torch.rand (served from its noise input), "
                                f"but it called {getattr(func, '__name__', func)}")
-        shape = torch.Size(args[0] if len(args) == 1 and not isinstance(args[0], int) else args)
+        dims = args[0] if len(args) == 1 and not isinstance(args[0], int) else args
+        shape = torch.Size(kwargs.get("size", dims))
         width = math.prod(shape[1:])
         if self.noise is None:
             self.widths.append(width)

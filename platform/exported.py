@@ -32,8 +32,8 @@ from tb3nav.platform.deploy import DeployablePolicy, RecurrentPolicy
 from tb3nav.platform.evaluation import EvaluationResult, evaluate_policy
 from tb3nav.platform.loop import EVAL_SEED_OFFSET, finish_env_stack, make_env_stack, seed_everything
 
-__all__ = ["MANIFEST_FORMAT", "FORMATS", "ExportedPolicy", "PolicyController", "RecordedSteps", "export_files", "manifest_of",
-           "record_steps", "action_differences", "evaluate_exported", "robot_inputs"]
+__all__ = ["MANIFEST_FORMAT", "FORMATS", "ExportedPolicy", "PolicyController", "RecordedSteps", "export_files",
+           "manifest_of", "record_steps", "action_differences", "evaluate_exported", "robot_inputs"]
 
 MANIFEST_FORMAT = "tb3nav-exported-policy-v1"
 #: format name -> file suffix

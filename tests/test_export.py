@@ -174,7 +174,8 @@ def test_unreadable_ranges_read_as_range_max(fmt, exported):
     np.testing.assert_array_equal(out["action"][1], out["action"][2])
     box = runner.manifest["action"]
     assert (out["action"] >= np.array(box["low"])).all() and (out["action"] <= np.array(box["high"])).all()
-    scale = np.array([runner.manifest["speeds"]["max_linear_velocity"], runner.manifest["speeds"]["max_angular_velocity"]])
+    speeds = runner.manifest["speeds"]
+    scale = np.array([speeds["max_linear_velocity"], speeds["max_angular_velocity"]])
     np.testing.assert_allclose(out["velocity"], out["action"] * scale, rtol=1e-6)
 
 

@@ -9,7 +9,7 @@ ARGS   ?=
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -e '.[test,export]'
+	$(PY) -m pip install -q -e '.[test,export,sweep]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -77,3 +77,22 @@ def test_the_components_snippet_runs(capsys):
     runpy.run_path(str(SNIPPET), run_name="__main__")
     printed = capsys.readouterr().out
     assert "latent (8, 16)" in printed and "reconstruction (8, 5, 14)" in printed and "imagined state (8, 16)" in printed
+
+
+def test_the_readme_plain_ddpg_trains_through_the_loop(tmp_path):
+    """docs/snippets/plain_ddpg.py (the README's "Add an algorithm") through tb3nav-train with its own config dir."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT, subprocess_env
+
+    snippets = ROOT / "docs" / "snippets"
+    cmd = [sys.executable, "-m", "tb3nav.recipes.train", f"hydra.searchpath=[file://{snippets / 'conf'}]",
+           "algo=plain_ddpg", "experiment=debug", "train.algo_preset=null", "train.total_env_steps=1100",
+           f"run_dir={tmp_path / 'run'}"]
+    out = subprocess.run(cmd, cwd=ROOT, env=subprocess_env(PYTHONPATH=str(snippets)), capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert summary["episodes"] == 4 and summary["updates"] > 0

@@ -29,10 +29,9 @@ from torchrl.envs import TransformedEnv
 
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save
-from tb3nav.platform.config import resolve_callable
 from tb3nav.platform.loop import (
     EVAL_SEED_OFFSET,
-    _typed_algo_config,
+    build_algorithm,
     finish_env_stack,
     make_env_stack,
     resolve_device,
@@ -135,7 +134,7 @@ def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int
     seed = cfg.seed + EVAL_SEED_OFFSET if seed is None else seed
     seed_everything(seed)
     env = make_env_stack(cfg.env, seed=seed, num_robots=num_robots)
-    algo = resolve_callable(cfg.algo.builder)(_typed_algo_config(cfg.algo), env, resolve_device(device))
+    algo = build_algorithm(cfg.algo, env, resolve_device(device))
     finish_env_stack(env, algo)
     try:
         algo.eval_policy.load_state_dict(state["eval_policy"])

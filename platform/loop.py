@@ -621,7 +621,13 @@ def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) ->
         cfg: a composed config (see :mod:`tb3nav.platform.config`).
         env_factory: ``factory(options: dict, seed=...) -> EnvBase`` (default: ``tb3nav.envs.nav_env.make_env``).
     """
-    run = build_run(validate_run(cfg), env_factory)
+    cfg = validate_run(cfg)
+    finished = _finished_summary(cfg)
+    if finished is not None:  # e.g. a sweep run again: its finished runs are skipped, nothing is built or written
+        log.info("%s already finished at env step %d (success %.0f %%); nothing to do", cfg.run_dir,
+                 finished["env_steps"], 100 * finished["success_rate"])
+        return finished
+    run = build_run(cfg, env_factory)
     try:
         with RunDirectory(run.run_dir) as claim:
             state = _resume(run)
@@ -629,6 +635,20 @@ def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) ->
             return _run_loop(run, state).to_dict()
     finally:
         run.close()
+
+
+def _finished_summary(cfg: DictConfig) -> dict[str, Any] | None:
+    """The final evaluation of the run in ``cfg.run_dir`` when it already reached ``train.total_env_steps`` with this
+    very config (the checkpoint's config hash), else ``None``."""
+    run_dir = Path(cfg.run_dir)
+    summary, last = run_dir / "eval.json", run_dir / "last.pt"
+    if not (cfg.train.final_eval and summary.is_file() and last.is_file()):
+        return None
+    checkpoint = load_checkpoint(last)
+    if (checkpoint["loop"]["env_steps"] < cfg.train.total_env_steps
+            or checkpoint["config_hash"] != config_hash(OmegaConf.to_container(cfg, resolve=True))):
+        return None
+    return json.loads(summary.read_text())
 
 
 def _progress_bar(cfg: DictConfig, total: int, initial: int):

@@ -50,6 +50,7 @@ __all__ = [
     "newest_per_seed",
     "bootstrap_ci",
     "mean_curve",
+    "mean_or_none",
     "REACH_SUCCESS",
     "CODE_PATHS",
 ]
@@ -350,7 +351,8 @@ def newest_per_seed(runs: Sequence[RunRecord]) -> tuple[list[RunRecord], list[Ru
     return sorted(kept, key=lambda r: r.seed), superseded
 
 
-def _mean(values: Sequence[float]) -> float | None:
+def mean_or_none(values: Sequence[float]) -> float | None:
+    """The mean of ``values``; ``None`` for none."""
     return sum(values) / len(values) if values else None
 
 
@@ -368,7 +370,8 @@ def build_cell(algo: str, beams: int, stage: int, runs: list[RunRecord], study: 
         algo=algo, preset=kept[0].preset if kept else None, beams=beams, stage=stage, seeds=len(kept),
         success_mean=final[0], ci_low=final[1], ci_high=final[2],
         best_success_mean=best[0], best_ci_low=best[1], best_ci_high=best[2],
-        env_steps=_mean([r.env_steps for r in kept]), steps_to_reach_mean=_mean(reached), reached=len(reached),
+        env_steps=mean_or_none([r.env_steps for r in kept]), steps_to_reach_mean=mean_or_none(reached),
+        reached=len(reached),
         study_success=study_row[stage - 1] / 100 if study_row and len(study_row) >= stage else None,
         study_rule="best" if algo in study.best_of_evaluations else "final",
         stale=bool(stale), stale_seeds=len(stale),

@@ -12,6 +12,7 @@ import yaml
 from conftest import LINEAR_STEERING_CFG, compose_config, debug_overrides
 from tb3nav.platform.loop import train
 from tb3nav.platform.report import (
+    Cell,
     StudyConfig,
     bootstrap_ci,
     build_cells,
@@ -23,6 +24,7 @@ from tb3nav.platform.report import (
     read_run,
     stale_reason,
 )
+from tb3nav.platform.study_tables import cell_text, reach_table, success_table
 
 STUDY = StudyConfig(
     algorithms={"SAC": ["sac"], "DreamerV3": ["dreamerv3", "dreamerv3_small"]},
@@ -182,3 +184,28 @@ def test_mean_curve_averages_the_seeds_where_they_overlap(tmp_path):
     assert curve["env_steps"] == [0, 50, 100] and curve["seeds"] == [3, 3, 2]
     assert curve["mean"] == pytest.approx([1 / 3, 0.5, 0.75])
     assert all(low <= mean <= high for mean, low, high in zip(curve["mean"], curve["ci_low"], curve["ci_high"]))
+
+
+# ----------------------------------------------------------------------------------------------------- tables
+
+
+def cell(stage: int, seeds: int, **fields) -> Cell:
+    values = dict(algo="SAC", preset="sac" if seeds else None, beams=10, stage=stage, seeds=seeds,
+                  success_mean=None, ci_low=None, ci_high=None, best_success_mean=None, best_ci_low=None,
+                  best_ci_high=None, env_steps=None, steps_to_reach_mean=None, reached=0, study_success=0.99,
+                  study_rule="final", stale=False, stale_seeds=0)
+    return Cell(**{**values, **fields})
+
+
+def test_tables_show_ours_the_study_s_and_the_mean_over_stages_with_runs():
+    cells = [cell(1, 3, success_mean=0.85, ci_low=0.62, ci_high=1.0, best_success_mean=1.0, stale=True,
+                  reached=2, steps_to_reach_mean=12345.4),
+             cell(2, 1, success_mean=0.5, study_success=0.89),
+             cell(3, 0, study_success=0.96)]
+    assert cell_text(cells[0], "final") == "85 [62, 100] n=3 · 99 †"
+    assert cell_text(cells[0], "best") == "100 n=3 · 99 †" and cell_text(cells[2], "final") == "– · 96"
+    lines = success_table(cells, 10, "final").splitlines()
+    assert lines[0] == "| algo | S1 | S2 | S3 | mean |" and len(lines) == 3
+    assert lines[2].startswith("| SAC (`sac`) | 85 [62, 100] n=3") and lines[2].endswith("| 68 (2 of 3 stages) · 94 |")
+    assert reach_table(cells, 10, 0.9).splitlines()[2] == "| SAC | 12,345 (2/3) | never (0/1) | – |"
+    assert success_table(cells, 360, "final").splitlines()[0] == "| algo | mean |"  # no row at that beam count

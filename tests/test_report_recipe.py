@@ -9,14 +9,9 @@ import pytest
 from hydra import compose, initialize_config_module
 
 from test_platform_report import write_run
-from tb3nav.recipes.report import (
-    README_END,
-    README_START,
-    BenchmarkTable,
-    records_markdown,
-    report,
-    rewrite_region,
-)
+from tb3nav.platform.benchmark_page import BenchmarkTable, records_markdown
+from tb3nav.platform.study_pages import README_END, README_START, rewrite_region
+from tb3nav.recipes.report import report
 
 README = f"# title\n\nintro\n\n{README_START}\nold table\n{README_END}\n\n## after\n"
 

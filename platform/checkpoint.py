@@ -53,8 +53,10 @@ class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be read, or that belongs to another run."""
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by the loop; a missing, truncated or foreign file is a :class:`CheckpointError`."""
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu",
+                    formats: tuple[str, ...] = (CHECKPOINT_FORMAT,)) -> dict[str, Any]:
+    """Read a checkpoint written by the loop (or another of our files whose ``format`` is in ``formats``); a missing,
+    truncated or foreign file is a :class:`CheckpointError`."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file; give the path of a last.pt or best.pt written by "
@@ -70,9 +72,9 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if found == BUFFER_FORMAT:
         raise CheckpointError(f"checkpoint {path}: a replay-buffer file, not a checkpoint; give the run's last.pt or "
                               "best.pt")
-    if found != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {path}: format {found!r} is not {CHECKPOINT_FORMAT!r}; give a last.pt or "
-                              "best.pt written by tb3nav-train")
+    if found not in formats:
+        raise CheckpointError(f"checkpoint {path}: format {found!r} is not {' or '.join(map(repr, formats))}; give a "
+                              "last.pt or best.pt written by tb3nav-train")
     return state
 
 

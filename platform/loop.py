@@ -81,7 +81,6 @@ from tb3nav.platform.rundir import RunDirectory
 
 __all__ = [
     "train",
-    "evaluate_checkpoint",
     "restore_checkpoint",
     "RestoredRun",
     "build_run",
@@ -726,40 +725,3 @@ def restore_checkpoint(
         raise CheckpointError(f"checkpoint {path}: does not fit its algorithm ({one_line(error)[:160]}); give "
                               "another checkpoint") from error
     return RestoredRun(state, cfg, env, algo, seed)
-
-
-def evaluate_checkpoint(
-    checkpoint: str | Path,
-    *,
-    episodes: int = 100,
-    num_robots: int | None = None,
-    seed: int | None = None,
-    env_overrides: Mapping[str, Any] | None = None,
-    device: str = "cpu",
-    out: str | Path | None = None,
-    gif: bool = False,
-    gif_frames: int = 300,
-) -> dict[str, Any]:
-    """Evaluate the deterministic policy of a checkpoint written by :func:`train` on ``episodes`` episodes.
-
-    Writes ``<out>.csv`` (one row per episode) and ``<out>.json`` (summary, per-episode list); ``out`` defaults to
-    ``<checkpoint dir>/evaluate_<checkpoint name>``. ``env_overrides`` change the training env's options (e.g.
-    another ``stage``); ``seed`` defaults to the training seed + :data:`EVAL_SEED_OFFSET` (the episodes the
-    periodic evaluation used). Returns the summary plus ``checkpoint``, ``env_steps`` and the output paths.
-    """
-    path = Path(checkpoint)
-    restored = restore_checkpoint(path, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
-    state, cfg, env, algo, seed = restored.state, restored.cfg, restored.env, restored.algo, restored.seed
-    frames: list[np.ndarray] | None = [] if gif else None
-    try:
-        result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames)
-    finally:
-        env.close()
-    stem = Path(out) if out is not None else path.parent / f"evaluate_{path.stem}"
-    extra = {"checkpoint": str(path), "env_steps": state["loop"]["env_steps"], "seed": seed,
-             "env": OmegaConf.to_container(cfg.env, resolve=True)}
-    csv_path, json_path = result.write(stem, extra=extra)
-    summary = {**result.summary(), **extra, "csv": str(csv_path), "json": str(json_path)}
-    if frames:
-        summary["gif"] = str(save_gif(frames, stem.with_suffix(".gif")))
-    return summary

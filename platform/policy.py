@@ -23,12 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-import torch
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import TransformedEnv
 
+from tb3nav.envs.render import save_gif
 from tb3nav.platform.algorithm import Algorithm
-from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save
+from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save, load_checkpoint
+from tb3nav.platform.evaluation import evaluate_policy
 from tb3nav.platform.loop import (
     EVAL_SEED_OFFSET,
     build_algorithm,
@@ -40,7 +42,7 @@ from tb3nav.platform.loop import (
 )
 
 __all__ = ["POLICY_FORMAT", "POLICY_NAME", "MAX_POLICY_BYTES", "RestoredPolicy", "code_version", "file_sha256",
-           "find_policy_source", "restore_policy", "save_policy"]
+           "evaluate_checkpoint", "find_policy_source", "restore_policy", "save_policy"]
 
 POLICY_FORMAT = "tb3nav-policy-v1"
 #: The small checkpoint's file name inside a run or results folder.
@@ -95,7 +97,7 @@ def find_policy_source(path: str | Path) -> Path:
 class RestoredPolicy:
     """What :func:`restore_policy` rebuilds: a fresh env stack with the algorithm's transforms, the algorithm (only
     its acting networks hold trained weights when read from a policy file), the run's config, the env seed and the
-    file's metadata (``code``, ``source``; empty for a training checkpoint)."""
+    file's metadata (``code``, ``source``; empty for a training checkpoint) and the env steps it was trained for."""
 
     cfg: DictConfig
     env: TransformedEnv
@@ -103,19 +105,11 @@ class RestoredPolicy:
     seed: int
     path: Path
     metadata: dict[str, Any]
+    env_steps: int
 
 
 def _read(path: Path) -> dict[str, Any]:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # our own files (configs are plain dicts)
-    except Exception as error:
-        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or unreadable ({type(error).__name__}: "
-                              f"{error})") from error
-    found = state.get("format") if isinstance(state, dict) else type(state).__name__
-    if found not in (POLICY_FORMAT, CHECKPOINT_FORMAT):
-        raise CheckpointError(f"checkpoint {str(path)!r} has format {found!r}, expected {POLICY_FORMAT!r} or "
-                              f"{CHECKPOINT_FORMAT!r}")
-    return state
+    return load_checkpoint(path, formats=(POLICY_FORMAT, CHECKPOINT_FORMAT))
 
 
 def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int | None = None,
@@ -127,7 +121,7 @@ def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int
     state = _read(path)
     if state["format"] == CHECKPOINT_FORMAT:
         run = restore_checkpoint(path, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
-        return RestoredPolicy(run.cfg, run.env, run.algo, run.seed, path, {})
+        return RestoredPolicy(run.cfg, run.env, run.algo, run.seed, path, {}, int(run.state["loop"]["env_steps"]))
     cfg = OmegaConf.create(state["config"])
     if env_overrides:
         cfg.env = OmegaConf.merge(cfg.env, dict(env_overrides))
@@ -142,7 +136,8 @@ def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int
     except Exception as error:
         env.close()
         raise CheckpointError(f"policy {str(path)!r} does not fit its algorithm {cfg.algo.name!r}: {error}") from error
-    return RestoredPolicy(cfg, env, algo, seed, path, {"code": state["code"], "source": state["source"]})
+    return RestoredPolicy(cfg, env, algo, seed, path, {"code": state["code"], "source": state["source"]},
+                          int(state["source"]["env_steps"]))
 
 
 def save_policy(checkpoint: str | Path, out: str | Path | None = None) -> Path:
@@ -175,3 +170,41 @@ def save_policy(checkpoint: str | Path, out: str | Path | None = None) -> Path:
                               f"{MAX_POLICY_BYTES / 2**20:.0f} MB budget of a policy file")
     atomic_torch_save(record, out)
     return out
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    *,
+    episodes: int = 100,
+    num_robots: int | None = None,
+    seed: int | None = None,
+    env_overrides: Mapping[str, Any] | None = None,
+    device: str = "cpu",
+    out: str | Path | None = None,
+    gif: bool = False,
+    gif_frames: int = 300,
+) -> dict[str, Any]:
+    """Evaluate the deterministic policy of a training checkpoint, a policy file (:func:`save_policy`) or a run or
+    results folder holding either (:func:`find_policy_source`) on ``episodes`` episodes.
+
+    Writes ``<out>.csv`` (one row per episode) and ``<out>.json`` (summary, per-episode list); ``out`` defaults to
+    ``<checkpoint dir>/evaluate_<checkpoint name>``. ``env_overrides`` change the training env's options (e.g.
+    another ``stage``); ``seed`` defaults to the training seed + :data:`EVAL_SEED_OFFSET` (the episodes the
+    periodic evaluation used). Returns the summary plus ``checkpoint``, ``env_steps`` and the output paths.
+    (An exported ``.onnx`` / ``.ts`` file: :func:`tb3nav.platform.exported.evaluate_exported`.)
+    """
+    restored = restore_policy(checkpoint, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
+    path, cfg, env, algo, seed = restored.path, restored.cfg, restored.env, restored.algo, restored.seed
+    frames: list[np.ndarray] | None = [] if gif else None
+    try:
+        result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames)
+    finally:
+        env.close()
+    stem = Path(out) if out is not None else path.parent / f"evaluate_{path.stem}"
+    extra = {"checkpoint": str(path), "env_steps": restored.env_steps, "seed": seed,
+             "env": OmegaConf.to_container(cfg.env, resolve=True)}
+    csv_path, json_path = result.write(stem, extra=extra)
+    summary = {**result.summary(), **extra, "csv": str(csv_path), "json": str(json_path)}
+    if frames:
+        summary["gif"] = str(save_gif(frames, stem.with_suffix(".gif")))
+    return summary

@@ -1,8 +1,10 @@
-"""Evaluate a checkpoint's deterministic policy on N episodes (100 by default).
+"""Evaluate a trained policy's deterministic actions on N episodes (100 by default).
 
     python -m tb3nav.recipes.evaluate checkpoint=runs/sac/stage1-beams10-seed0/best.pt
     tb3nav-evaluate checkpoint=.../last.pt episodes=200 num_robots=16 gif=true
     tb3nav-evaluate checkpoint=.../best.pt +env.stage=2            # another stage, same policy
+    tb3nav-evaluate checkpoint=results/td3/stage1-beams10-seed0     # a results folder's policy.pt
+    tb3nav-evaluate checkpoint=exported/td3-stage1.onnx              # an exported file, through ONNX Runtime
 
 Writes ``evaluate_<checkpoint>.csv`` (outcome and length of each episode) and ``.json`` (success, collision and
 timeout rates, mean steps of successful episodes) next to the checkpoint (``out=...`` to change), and prints the
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Optional
 
 import hydra
@@ -21,7 +24,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from tb3nav.platform.cli import user_errors
 from tb3nav.platform.config import as_schema, require, require_int
-from tb3nav.platform.loop import evaluate_checkpoint
+from tb3nav.platform.exported import FORMATS, evaluate_exported
+from tb3nav.platform.policy import evaluate_checkpoint
 
 
 @dataclass
@@ -29,7 +33,8 @@ class EvaluateConfig:
     """Options of ``tb3nav-evaluate``.
 
     Attributes:
-        checkpoint: path of a ``last.pt`` / ``best.pt`` written by ``tb3nav-train``.
+        checkpoint: a ``last.pt`` / ``best.pt`` written by ``tb3nav-train``, a ``policy.pt``, a run or results
+            folder holding one, or a file written by ``tb3nav-export`` (``.onnx``, ``.ts``).
         episodes: completed episodes to count (split evenly over the robots; see tb3nav.platform.evaluation).
         num_robots: robots of the evaluation env (``None``: as in training).
         seed: env seed (``None``: the training run's evaluation seed).
@@ -64,18 +69,24 @@ ConfigStore.instance().store(name="evaluate_schema", node=EvaluateConfig)
 @user_errors
 def _evaluate(cfg: DictConfig) -> None:
     as_schema(cfg, EvaluateConfig)
-    summary = evaluate_checkpoint(
-        cfg.checkpoint,
-        episodes=cfg.episodes,
-        num_robots=cfg.num_robots,
-        seed=cfg.seed,
-        env_overrides=OmegaConf.to_container(cfg.env),
-        device=cfg.device,
-        out=cfg.out,
-        gif=cfg.gif,
-        gif_frames=cfg.gif_frames,
-    )
+    env = OmegaConf.to_container(cfg.env)
+    if Path(cfg.checkpoint).suffix in FORMATS.values():
+        summary = _evaluate_exported_file(cfg, env)
+    else:
+        summary = evaluate_checkpoint(cfg.checkpoint, episodes=cfg.episodes, num_robots=cfg.num_robots, seed=cfg.seed,
+                                      env_overrides=env, device=cfg.device, out=cfg.out, gif=cfg.gif,
+                                      gif_frames=cfg.gif_frames)
     print(json.dumps(summary, indent=1))
+
+
+def _evaluate_exported_file(cfg: DictConfig, env: dict[str, Any]) -> dict[str, Any]:
+    path = Path(cfg.checkpoint)
+    require(path.is_file(), "checkpoint", str(path), "no such file; give a file written by tb3nav-export")
+    result = evaluate_exported(path, episodes=cfg.episodes, num_robots=cfg.num_robots, seed=cfg.seed,
+                               env_overrides=env)
+    stem = Path(cfg.out) if cfg.out else path.with_name(f"evaluate_{path.stem}")
+    csv_path, json_path = result.write(stem, extra={"checkpoint": str(path), "seed": cfg.seed})
+    return {**result.summary(), "checkpoint": str(path), "csv": str(csv_path), "json": str(json_path)}
 
 
 def main() -> None:

@@ -17,7 +17,7 @@ import yaml
 
 from conftest import LINEAR_STEERING_CFG, ROOT, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
-from tb3nav.platform.loop import evaluate_checkpoint
+from tb3nav.platform.policy import evaluate_checkpoint
 from tb3nav.platform.metrics import read_jsonl
 
 ALGOS = sorted(p.stem for p in (ROOT / "conf" / "algo").glob("*.yaml"))

@@ -111,13 +111,13 @@ hydra:
     - train.eval_episodes=2
     - train.checkpoint_every=0
     - logger.progress_bar=false
-    - runs_root=/tmp/pytest-of-root/pytest-26/test_sweep_again_skips_finishe0
+    - runs_root=/tmp/pytest-of-root/pytest-32/test_sweep_again_skips_finishe0
     - algo=td3
     - seed=0
   job:
     name: train
     chdir: false
-    override_dirname: algo=td3,experiment=debug,logger.progress_bar=false,runs_root=/tmp/pytest-of-root/pytest-26/test_sweep_again_skips_finishe0,seed=0,train.checkpoint_every=0,train.eval_episodes=2,train.eval_every=0,train.total_env_steps=64
+    override_dirname: algo=td3,experiment=debug,logger.progress_bar=false,runs_root=/tmp/pytest-of-root/pytest-32/test_sweep_again_skips_finishe0,seed=0,train.checkpoint_every=0,train.eval_episodes=2,train.eval_every=0,train.total_env_steps=64
     id: ???
     num: ???
     config_name: config
@@ -239,6 +239,6 @@ train:
   device: cpu
   threads: 1
 seed: 0
-runs_root: /tmp/pytest-of-root/pytest-26/test_sweep_again_skips_finishe0
+runs_root: /tmp/pytest-of-root/pytest-32/test_sweep_again_skips_finishe0
 run_name: ${algo.name}/stage${env.stage}-beams${env.beams}-seed${seed}
 run_dir: ${runs_root}/${run_name}

@@ -82,15 +82,13 @@ def find_policy_source(path: str | Path) -> Path:
     """``path`` itself if it is a file; in a run or results folder, its ``policy.pt``, else ``best.pt``, else
     ``last.pt``. A missing path is a :class:`CheckpointError` naming what was looked for."""
     path = Path(path)
-    if path.is_file():
-        return path
     if path.is_dir():
         for name in _SOURCES:
             if (path / name).is_file():
                 return path / name
         raise CheckpointError(f"checkpoint {str(path)!r}: the folder holds none of {', '.join(_SOURCES)}; "
                               "give a run directory, a results folder or a checkpoint file")
-    raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    return path  # a file, or a missing path that load_checkpoint reports
 
 
 @dataclass

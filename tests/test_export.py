@@ -240,9 +240,10 @@ def test_cli_errors_are_one_line_and_write_nothing(args, message, runs, tmp_path
 def test_a_missing_checkpoint_is_one_error_line(tmp_path):
     """What the CLI prints after ``error: `` (its printing is checked above)."""
     cfg = OmegaConf.structured(ExportConfig(checkpoint=str(tmp_path / "nothing"), out=str(tmp_path / "x")))
-    with pytest.raises(CheckpointError, match="does not exist") as error:
+    with pytest.raises(CheckpointError, match="no such file") as error:
         export(cfg)
-    assert str(error.value) == f"checkpoint {str(tmp_path / 'nothing')!r} does not exist"
+    assert str(error.value) == (f"checkpoint {tmp_path / 'nothing'}: no such file; give the path of a last.pt or "
+                                "best.pt written by tb3nav-train")
     with pytest.raises(CheckpointError, match="none of policy.pt, best.pt, last.pt"):
         restore_policy(tmp_path)
     assert sorted(tmp_path.iterdir()) == []

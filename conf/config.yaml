@@ -17,9 +17,9 @@ defaults:
 hydra:
   run:
     dir: .
-  sweep:
-    dir: .
-    subdir: .
+  sweep:  # a multirun's own record (multirun.yaml, submitit's job files) goes under runs_root, never the cwd
+    dir: ${runs_root}/multirun
+    subdir: ${hydra.job.num}
   output_subdir: null
   job:
     chdir: false  # paths stay relative to where the command ran; assets are read through importlib.resources

@@ -27,7 +27,10 @@ def _sweep(runs_root, *overrides: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("launcher", ["local", "submitit_local"])
 def test_debug_sweep_runs_every_job_in_its_own_directory(tmp_path, launcher):
+    before = {p.name for p in ROOT.iterdir()}
     _sweep(tmp_path, f"hydra/launcher={launcher}", "algo=td3", "seed=0,1")
+    assert {p.name for p in ROOT.iterdir()} == before, "the sweep wrote into the working directory"
+    assert (tmp_path / "multirun" / "multirun.yaml").is_file()
     for seed in (0, 1):
         run_dir = tmp_path / "td3" / f"stage1-beams10-seed{seed}"
         assert (run_dir / "eval.json").is_file(), f"{run_dir} has no final evaluation"

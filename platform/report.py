@@ -32,6 +32,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import yaml
 
 from tb3nav.platform.metrics import STEP_KEY, read_jsonl
+from tb3nav.platform.policy import save_policy
 
 __all__ = [
     "export_run",
@@ -143,7 +144,8 @@ def export_run(run_dir: str | os.PathLike, results_root: str | os.PathLike = "re
     """Copy a finished run's artefacts to ``<results_root>/<algo>/stage<k>-beams<b>-seed<s>/``; returns it.
 
     The folder's ``eval.json`` records the code commit and dirty flag of ``repo`` (unless the run recorded its own
-    ``code_commit``) and the export time, so that the report can tell whether today's code reproduces it."""
+    ``code_commit``) and the export time, so that the report can tell whether today's code reproduces it; its
+    ``policy.pt`` holds the networks needed to act (from the run's ``last.pt``), which ``tb3nav-evaluate`` loads."""
     run_dir = Path(run_dir)
     config_path, eval_path = run_dir / "config.yaml", run_dir / "eval.json"
     for path in (config_path, eval_path, run_dir / "metrics.jsonl"):
@@ -173,6 +175,8 @@ def export_run(run_dir: str | os.PathLike, results_root: str | os.PathLike = "re
         if (run_dir / name_).is_file():
             shutil.copyfile(run_dir / name_, out / name_)
     plot_success_curve(rows, out / "curve.png", title=f"{config['algo']['name']} {name}")
+    if (run_dir / "last.pt").is_file():  # the final weights, those eval.json evaluated: tb3nav-evaluate reads it
+        save_policy(run_dir / "last.pt", out / "policy.pt")
     return out
 
 

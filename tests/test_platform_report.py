@@ -209,3 +209,16 @@ def test_tables_show_ours_the_study_s_and_the_mean_over_stages_with_runs():
     assert lines[2].startswith("| SAC (`sac`) | 85 [62, 100] n=3") and lines[2].endswith("| 68 (2 of 3 stages) · 94 |")
     assert reach_table(cells, 10, 0.9).splitlines()[2] == "| SAC | 12,345 (2/3) | never (0/1) | – |"
     assert success_table(cells, 360, "final").splitlines()[0] == "| algo | mean |"  # no row at that beam count
+
+
+def test_a_results_folder_holds_a_policy_that_reproduces_its_evaluation(tmp_path, code_repo):
+    from tb3nav.platform.policy import evaluate_checkpoint
+
+    run_dir = tmp_path / "run"
+    train(compose_config(debug_overrides(run_dir, "seed=3", "train.eval_every=0"), algo=LINEAR_STEERING_CFG))
+    out = export_run(run_dir, tmp_path / "results", repo=code_repo)
+    summary = json.loads((out / "eval.json").read_text())
+    again = evaluate_checkpoint(out / "policy.pt", episodes=summary["episodes"], out=tmp_path / "again")
+    assert again["env_steps"] == summary["env_steps"]
+    for key in ("success_rate", "collision_rate", "timeout_rate", "mean_length"):
+        assert again[key] == summary[key], key

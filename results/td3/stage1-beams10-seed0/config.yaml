@@ -37,13 +37,16 @@ algo:
   critic_hidden:
   - 400
   - 300
-  actor_lr: 0.001
-  critic_lr: 0.001
   gamma: 0.99
-  tau: 0.005
   batch_size: 128
   replay_size: 100000
   num_critics: 2
+  loss_function: l2
+  prefill_steps: 1000
+  updates_per_env_step: 1.0
+  actor_lr: 0.001
+  critic_lr: 0.001
+  tau: 0.005
   policy_noise: 0.2
   noise_clip: 0.5
   actor_delay: 2
@@ -54,9 +57,6 @@ algo:
     ou_dt: 0.01
     annealing_steps: 0
     final_scale: 1.0
-  loss_function: l2
-  prefill_steps: 1000
-  updates_per_env_step: 1.0
 logger:
   wandb: true
   wandb_mode: offline
@@ -73,12 +73,12 @@ train:
   eval_gif: false
   eval_gif_frames: 300
   checkpoint_every: 5000
-  checkpoint_replay_buffer: false
+  checkpoint_replay_buffer: true
   resume: true
   algo_preset: null
   device: cpu
   threads: 1
 seed: 0
-runs_root: runs/bench
+runs_root: runs
 run_name: td3/stage1-beams10-seed0
-run_dir: runs/bench/td3/stage1-beams10-seed0
+run_dir: runs/cells/td3-stage1-beams10-seed0

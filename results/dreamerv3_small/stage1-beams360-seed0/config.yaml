@@ -82,20 +82,23 @@ algo:
   lambda_dynamic: 1.0
   lambda_representation: 0.1
   lambda_reco: 1.0
+  reco_part_weights:
+    goal: 100.0
   lambda_reward: 1.0
   lambda_continue: 1.0
   replay_value_loss_weight: 0.3
-  model_lr: 0.0001
-  actor_lr: 3.0e-05
-  critic_lr: 3.0e-05
+  model_lr: 0.0003
+  actor_lr: 0.0001
+  critic_lr: 0.0001
   agc: 0.3
   optimizer_eps: 1.0e-20
-  lr_warmup_steps: 1000
+  lr_warmup_steps: 0
   batch_size: 16
-  seq_len: 64
+  seq_len: 32
   train_ratio: 64.0
   replay_capacity: 200000
   prefill_steps: 500
+  reward_replay_fraction: 0.25
   compile_train_step: false
   cudagraph: false
   rssm_scan_unroll: 8
@@ -116,12 +119,12 @@ train:
   eval_gif: false
   eval_gif_frames: 300
   checkpoint_every: 5000
-  checkpoint_replay_buffer: false
+  checkpoint_replay_buffer: true
   resume: true
   algo_preset: null
   device: cpu
   threads: 1
 seed: 0
-runs_root: runs/bench
+runs_root: runs
 run_name: dreamerv3_small/stage1-beams360-seed0
-run_dir: runs/bench/dreamerv3_small/stage1-beams360-seed0
+run_dir: runs/cells/dreamerv3_small-stage1-beams360-seed0

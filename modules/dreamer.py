@@ -279,6 +279,9 @@ class DreamerV3(Algorithm):
     ``loc``, ``scale``, ``action``, ``action_log_prob`` and carry ``("next", state | belief | previous_action)``).
     """
 
+    optimizer_state_keys = ("stepper",)  # the optimiser and the slow critic's update progress
+    run_state_keys = ("num_updates",)
+
     def __init__(self, cfg: DreamerV3Config, *, obs_dim: int, action_spec: Bounded, num_robots: int = 1,
                  device: torch.device | str = "cpu", observation_slices: Mapping[str, slice] | None = None):
         cfg = coerce_config(cfg)

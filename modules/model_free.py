@@ -331,6 +331,8 @@ class _ModelFreeAlgorithm(Algorithm):
     cfg: SACConfig | TD3Config
     loss: Any
     optimizers: dict[str, torch.optim.Optimizer]
+    optimizer_state_keys = ("optimizers",)
+    run_state_keys = ("num_updates", "exploration", "last_actor_loss")  # a warm start keeps its own
 
     def __init__(self, cfg, observation_dim: int, action_spec, device) -> None:
         self.cfg = cfg

@@ -6,7 +6,9 @@ The loop never asks which algorithm it runs. It asks an :class:`Algorithm` for:
   ratio holds whatever the number of parallel robots) and how many random prefill steps come first (after the
   prefill the total update count is ``round((env_steps - prefill_steps) * updates_per_env_step)``);
 - one update from one replayed batch, returning detached scalar metrics;
-- a state dict holding every network, optimiser, normaliser and counter of its own.
+- a state dict holding every network, optimiser, normaliser and counter of its own;
+- which top-level entries of that state dict are optimiser state and which are the run's own counters, so that a
+  warm start (``train.init_from``) takes another run's networks without them (:meth:`Algorithm.load_warm_start`).
 
 An algorithm is built by a *builder*, ``builder(cfg, env, device) -> Algorithm``, named in its config as
 ``algo.builder: "package.module:function"``. Shapes come from ``env``'s specs (``env.action_spec_unbatched``,
@@ -16,6 +18,7 @@ An algorithm is built by a *builder*, ``builder(cfg, env, device) -> Algorithm``
 from __future__ import annotations
 
 import abc
+import copy
 from typing import Any, Mapping
 
 from tensordict import TensorDictBase
@@ -34,6 +37,11 @@ class Algorithm(abc.ABC):
     updates_per_env_step: float = 1.0
     #: Env steps taken with uniformly random actions before the first update (replay prefill).
     prefill_steps: int = 0
+    #: Top-level keys of :meth:`state_dict` holding optimiser state: a warm start takes them only when asked to.
+    optimizer_state_keys: tuple[str, ...] = ()
+    #: Top-level keys of :meth:`state_dict` holding the run's own counters and schedules (update count,
+    #: exploration annealing, ...): a warm start never takes them.
+    run_state_keys: tuple[str, ...] = ()
 
     def env_transforms(self) -> list[Transform]:
         """Transforms appended to the batched env before collection and evaluation (e.g. InitTracker and
@@ -71,6 +79,14 @@ class Algorithm(abc.ABC):
     @abc.abstractmethod
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore :meth:`state_dict`; raises a clear error on a mismatch."""
+
+    def load_warm_start(self, state: Mapping[str, Any], *, optimizers: bool = False) -> None:
+        """Start from another run's :meth:`state_dict`: its networks (and whatever else is not listed below), its
+        optimiser state only with ``optimizers``; the :attr:`run_state_keys` stay this algorithm's own. Goes
+        through :meth:`load_state_dict`, so a state of another algorithm or other shapes raises its error."""
+        own = self.state_dict()
+        keep = self.run_state_keys + (() if optimizers else self.optimizer_state_keys)
+        self.load_state_dict({**state, **{key: copy.deepcopy(own[key]) for key in keep if key in own}})
 
     def num_parameters(self) -> dict[str, int]:
         """Trainable parameter counts: ``{"total": n, <part>: n, ...}``. Default: empty (override)."""

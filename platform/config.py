@@ -148,6 +148,16 @@ class TrainConfig:
         algo_preset: name of an entry of ``algo.presets`` to merge into ``algo`` (e.g. ``debug``).
         device: ``cpu``, ``cuda``, ``cuda:<k>`` or ``auto`` (cuda when available) for the algorithm.
         threads: torch intra-op threads (the learner alternates with collection, so it may use every core).
+        init_from: a fresh run starts from another run's networks: a run directory (its ``last.pt``, the final
+            state of a finished run) or a checkpoint file of the same algorithm and shapes. The replay buffer, the
+            counters and the RNGs are this run's own. A run directory that already holds a checkpoint resumes it
+            instead (so a killed run goes on exactly).
+        init_optimizers: with ``init_from``, also take the optimiser state (moments, step counts).
+        init_normalizers: with ``init_from``, also take the env transforms' state (an algorithm's observation
+            normaliser). Statistics kept inside an algorithm's networks (DreamerV3's return scale) come with them.
+        curriculum: stages run one after another by one command (one job of a sweep), each link in its own run
+            directory (``env.stage`` set to the link's stage) and started from the previous link's final
+            checkpoint (``init_from``); see :mod:`tb3nav.platform.curriculum`. ``null``: one run on ``env.stage``.
     """
 
     total_env_steps: int = 100_000
@@ -164,6 +174,10 @@ class TrainConfig:
     algo_preset: Optional[str] = None
     device: str = "cpu"
     threads: int = 2
+    init_from: Optional[str] = None
+    init_optimizers: bool = False
+    init_normalizers: bool = False
+    curriculum: Optional[list[str]] = None
 
     def validate(self) -> "TrainConfig":
         for key in ("total_env_steps", "frames_per_batch", "eval_episodes", "eval_gif_frames"):
@@ -175,6 +189,11 @@ class TrainConfig:
         device = self.device
         require(device in DEVICES or (device.startswith("cuda:") and device[5:].isdigit()), "train.device", device,
                 f"allowed values are {', '.join(DEVICES)}, cuda:<index>")
+        require(self.init_from is None or self.init_from.strip() != "", "train.init_from", self.init_from,
+                "give a run directory or a checkpoint file, or null")
+        if self.curriculum is not None:
+            require(len(self.curriculum) > 0 and len(set(self.curriculum)) == len(self.curriculum),
+                    "train.curriculum", list(self.curriculum), "give distinct stages in order, e.g. [4,5,6], or null")
         return self
 
 
@@ -351,6 +370,7 @@ def validate_run(cfg: DictConfig) -> DictConfig:
 HASH_EXCLUDED_KEYS: tuple[str, ...] = (
     "train.total_env_steps",
     "train.resume",
+    "train.init_from",  # where a fresh run started; a resume continues from its own checkpoint (the source may move)
     "train.device",
     "train.threads",
     "train.eval_gif",

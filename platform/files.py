@@ -3,18 +3,19 @@
 Each write goes to ``<name>.tmp`` in the same directory, is flushed and fsynced, then ``os.replace``d over the
 target (atomic on POSIX within one file system); the directory is fsynced so that the rename itself survives a power
 loss. A write that raises (a full disk, a failing serialiser) removes its temporary file and leaves the target as it
-was.
+was. :func:`file_sha256` names a file's contents (the provenance of a policy or a warm start).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import BinaryIO, Callable
 
 import torch
 
-__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save"]
+__all__ = ["atomic_write", "atomic_write_text", "atomic_torch_save", "file_sha256"]
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -50,3 +51,12 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
 def atomic_torch_save(obj: object, path: str | os.PathLike) -> Path:
     """``torch.save(obj)`` to ``path`` atomically."""
     return atomic_write(path, lambda handle: torch.save(obj, handle))
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex), read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

@@ -78,6 +78,7 @@ from tb3nav.platform.evaluation import OUTCOMES, EvaluationResult, evaluate_poli
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
 from tb3nav.platform.metrics import MetricLogger, start_wandb
 from tb3nav.platform.rundir import RunDirectory
+from tb3nav.platform.warm_start import warm_start
 
 __all__ = [
     "train",
@@ -265,6 +266,7 @@ class LoopState:
     wandb_id: str = ""
     window: WindowStats = field(default_factory=WindowStats)
     last_eval: dict[str, Any] = field(default_factory=dict)
+    init_from: dict[str, Any] = field(default_factory=dict)  # the warm start's source (warm_start's provenance)
 
     def updates_due(self, ratio: float) -> int:
         if self.env_steps < self.learn_start_env_steps:
@@ -450,7 +452,8 @@ def _evaluate(run: Run, state: LoopState, logger: MetricLogger, *, final: bool) 
     seconds = time.perf_counter() - started
     summary = result.summary()
     stem = run.run_dir / "eval" / f"step{state.env_steps:09d}"
-    extra = {"env_steps": state.env_steps, "updates": state.updates, "wall_clock_s": state.elapsed_s}
+    extra = {"env_steps": state.env_steps, "updates": state.updates, "wall_clock_s": state.elapsed_s,
+             **({"init_from": state.init_from} if state.init_from else {})}
     result.write(stem, extra=extra)
     logger.log({"train/env_steps": state.env_steps, "train/updates": state.updates,
                 **{f"eval/{key}": value for key, value in summary.items() if value is not None},
@@ -590,10 +593,23 @@ class _RunRecord:
         self.handler.close()
 
 
-def _run_loop(run: Run, state: LoopState | None) -> LoopState:
+def _warm_start(run: Run) -> dict[str, Any]:
+    """A fresh run's ``train.init_from``: the source's networks (and what the options add) loaded into the run's
+    algorithm and env; returns the provenance (empty without ``init_from``)."""
+    train_cfg = run.cfg.train
+    if not train_cfg.init_from:
+        return {}
+    provenance = warm_start(run.algo, run.env, train_cfg.init_from, algo_name=run.cfg.algo.name,
+                            optimizers=train_cfg.init_optimizers, normalizers=train_cfg.init_normalizers)
+    log.info("%s starts from %s (sha256 %s, env step %d, stage %s)", run.run_dir, provenance["path"],
+             provenance["sha256"][:12], provenance["env_steps"], provenance["stage"])
+    return provenance
+
+
+def _run_loop(run: Run, state: LoopState | None, init_from: Mapping[str, Any]) -> LoopState:
     resumed = state is not None
     if state is None:
-        state = LoopState(learn_start_env_steps=int(run.algo.prefill_steps))
+        state = LoopState(learn_start_env_steps=int(run.algo.prefill_steps), init_from=dict(init_from))
         run.carried = run.env.reset()
     total = int(run.cfg.train.total_env_steps)
     with _RunRecord(run, state, resumed) as logger:
@@ -614,13 +630,17 @@ def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) ->
     (``env_steps``, ``updates``, ``episodes``, ``last_eval``, ...).
 
     The config is validated before anything is built, and the run directory claimed (one run per directory) and
-    its checkpoint read before anything is written: a command that fails on either leaves no trace.
+    its checkpoint (or, for a fresh run, ``train.init_from``'s) read before anything is written: a command that
+    fails on either leaves no trace. A chain (``train.curriculum``) runs through
+    :func:`tb3nav.platform.curriculum.train_curriculum`.
 
     Args:
         cfg: a composed config (see :mod:`tb3nav.platform.config`).
         env_factory: ``factory(options: dict, seed=...) -> EnvBase`` (default: ``tb3nav.envs.nav_env.make_env``).
     """
     cfg = validate_run(cfg)
+    require(not cfg.train.curriculum, "train.curriculum", list(cfg.train.curriculum or []),
+            "a chain runs through tb3nav.platform.curriculum.train_curriculum (as tb3nav-train does)")
     finished = _finished_summary(cfg)
     if finished is not None:  # e.g. a sweep run again: its finished runs are skipped, nothing is built or written
         log.info("%s already finished at env step %d (success %.0f %%); nothing to do", cfg.run_dir,
@@ -629,9 +649,10 @@ def train(cfg: DictConfig, env_factory: Callable[..., EnvBase] | None = None) ->
     run = build_run(cfg, env_factory)
     try:
         with RunDirectory(run.run_dir) as claim:
-            state = _resume(run)
+            state = _resume(run)  # a checkpoint in the run directory wins over train.init_from
+            init_from = _warm_start(run) if state is None else {}
             claim.start()
-            return _run_loop(run, state).to_dict()
+            return _run_loop(run, state, init_from).to_dict()
     finally:
         run.close()
 

@@ -17,7 +17,6 @@ preset that is the decoder, the heads, the critic, their optimiser moments and e
 
 from __future__ import annotations
 
-import hashlib
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from tb3nav.envs.render import save_gif
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save, load_checkpoint
 from tb3nav.platform.evaluation import evaluate_policy
+from tb3nav.platform.files import file_sha256
 from tb3nav.platform.loop import (
     EVAL_SEED_OFFSET,
     build_algorithm,
@@ -68,14 +68,6 @@ def code_version(root: str | Path | None = None) -> dict[str, Any]:
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no")
     return {"commit": commit.strip() if commit else None, "dirty": bool(status.strip()) if status is not None else None}
-
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def find_policy_source(path: str | Path) -> Path:

@@ -9,7 +9,9 @@ importable by subprocess runs with ``PYTHONPATH=tests``.
 
 from __future__ import annotations
 
+import hashlib
 import os
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Mapping
@@ -91,6 +93,9 @@ class LinearSteeringAlgorithm(Algorithm):
 
     Records ``collected``: ``(env_steps, updates done before this batch's updates)`` per ``on_collected`` call.
     """
+
+    optimizer_state_keys = ("optimizer",)
+    run_state_keys = ("updates",)
 
     def __init__(self, cfg: DictConfig, env, device: torch.device):
         obs_dim = env.observation_spec["observation"].shape[-1]
@@ -186,3 +191,44 @@ def subprocess_env(**extra: str) -> dict[str, str]:
 @pytest.fixture
 def linear_cfg() -> dict[str, Any]:
     return {**LINEAR_STEERING_CFG, "presets": dict(LINEAR_STEERING_CFG["presets"])}
+
+
+def snapshot(root: Path) -> dict[str, tuple]:
+    """Every path under ``root`` with its size, mtime and content hash."""
+    if not root.exists():
+        return {}
+    out = {}
+    for path in sorted(root.rglob("*")):
+        info = path.stat()
+        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "dir"
+        out[str(path.relative_to(root))] = (info.st_size, info.st_mtime_ns, digest)
+    return out
+
+
+@pytest.fixture
+def cli(monkeypatch, capfd):
+    """The recipe's ``main`` in this process (no interpreter start-up per case), with its argv, cwd, exit status
+    and stderr as a subprocess would have them."""
+    import importlib
+
+    from hydra.core.global_hydra import GlobalHydra
+
+    def run(recipe: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+        monkeypatch.chdir(cwd)
+        monkeypatch.setattr(sys, "argv", [recipe, *args])
+        GlobalHydra.instance().clear()
+        capfd.readouterr()
+        code = 0
+        try:
+            importlib.import_module(f"tb3nav.recipes.{recipe}").main()
+        except SystemExit as stop:
+            code = stop.code
+        captured = capfd.readouterr()
+        return subprocess.CompletedProcess(args, code, captured.out, captured.err)
+
+    return run
+
+
+def one_line_error(out: subprocess.CompletedProcess, expected: str) -> None:
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2 and lines == [f"error: {expected}"], (out.returncode, out.stderr[-3000:])

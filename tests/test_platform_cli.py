@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import os
 import shutil
 import subprocess
@@ -15,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from conftest import ROOT, compose_config, debug_overrides, subprocess_env
+from conftest import ROOT, compose_config, debug_overrides, one_line_error, snapshot, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
 from tb3nav.platform.loop import train
@@ -25,51 +24,10 @@ PY = sys.executable
 TRAIN = ["train", "algo=td3", "experiment=debug", "logger=files"]
 
 
-def _snapshot(root: Path) -> dict[str, tuple]:
-    """Every path under ``root`` with its size, mtime and content hash."""
-    if not root.exists():
-        return {}
-    out = {}
-    for path in sorted(root.rglob("*")):
-        info = path.stat()
-        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "dir"
-        out[str(path.relative_to(root))] = (info.st_size, info.st_mtime_ns, digest)
-    return out
-
-
 def _cli(recipe: str, *args: str, cwd: Path, **env: str) -> subprocess.CompletedProcess:
     """``python -m tb3nav.recipes.<recipe> args...`` in a subprocess (the real command line, its exit status)."""
     return subprocess.run([PY, "-m", f"tb3nav.recipes.{recipe}", *args], cwd=cwd, env=subprocess_env(**env),
                           capture_output=True, text=True, timeout=180)
-
-
-@pytest.fixture
-def cli(monkeypatch, capfd):
-    """The recipe's ``main`` in this process (no interpreter start-up per case), with its argv, cwd, exit status
-    and stderr as a subprocess would have them."""
-    import importlib
-
-    from hydra.core.global_hydra import GlobalHydra
-
-    def run(recipe: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-        monkeypatch.chdir(cwd)
-        monkeypatch.setattr(sys, "argv", [recipe, *args])
-        GlobalHydra.instance().clear()
-        capfd.readouterr()
-        code = 0
-        try:
-            importlib.import_module(f"tb3nav.recipes.{recipe}").main()
-        except SystemExit as stop:
-            code = stop.code
-        captured = capfd.readouterr()
-        return subprocess.CompletedProcess(args, code, captured.out, captured.err)
-
-    return run
-
-
-def _one_line_error(out: subprocess.CompletedProcess, expected: str) -> None:
-    lines = out.stderr.strip().splitlines()
-    assert out.returncode == 2 and lines == [f"error: {expected}"], (out.returncode, out.stderr[-3000:])
 
 
 @pytest.fixture(scope="module")
@@ -95,15 +53,15 @@ def run_copy(finished_run, tmp_path) -> Path:
 ])
 def test_a_bad_config_value_is_one_line_and_writes_nothing(cli, tmp_path, override, expected):
     out = cli(*TRAIN, override, cwd=tmp_path)
-    _one_line_error(out, expected)
+    one_line_error(out, expected)
     assert list(tmp_path.iterdir()) == []  # no run directory, no .hydra, no log
 
 
 def test_a_bad_value_on_a_finished_run_leaves_its_record_untouched(cli, run_copy):
-    before = _snapshot(run_copy)
+    before = snapshot(run_copy)
     out = cli(*TRAIN, f"run_dir={run_copy}", "train.total_env_steps=-1", cwd=run_copy.parent)
-    _one_line_error(out, "train.total_env_steps: -1 is not allowed; it must be an integer >= 1")
-    assert _snapshot(run_copy) == before
+    one_line_error(out, "train.total_env_steps: -1 is not allowed; it must be an integer >= 1")
+    assert snapshot(run_copy) == before
 
 
 @pytest.mark.parametrize("override", ["algo=ppo", "env.beamz=10"])
@@ -115,35 +73,35 @@ def test_hydras_own_errors_stay_one_message_without_traceback(cli, tmp_path, ove
 
 
 def test_checkpoint_errors_are_one_line_and_write_nothing(cli, run_copy):
-    before = _snapshot(run_copy)
+    before = snapshot(run_copy)
     cwd = run_copy.parent
     out = cli(*TRAIN, "algo=sac", f"run_dir={run_copy}", cwd=cwd)
-    _one_line_error(out, f"checkpoint {run_copy / 'last.pt'}: written by algo 'td3', this command runs algo 'sac'; "
+    one_line_error(out, f"checkpoint {run_copy / 'last.pt'}: written by algo 'td3', this command runs algo 'sac'; "
                          "give another run_dir, or algo=td3")
     buffer = next(run_copy.glob("replay_buffer-*.pt"))
     out = cli("evaluate", f"checkpoint={buffer}", cwd=cwd)
-    _one_line_error(out, f"checkpoint {buffer}: a replay-buffer file, not a checkpoint; give the run's last.pt or "
+    one_line_error(out, f"checkpoint {buffer}: a replay-buffer file, not a checkpoint; give the run's last.pt or "
                          "best.pt")
     missing = run_copy / "nope.pt"
     out = cli("evaluate", f"checkpoint={missing}", cwd=cwd)
-    _one_line_error(out, f"checkpoint {missing}: no such file; give the path of a last.pt or best.pt written by "
+    one_line_error(out, f"checkpoint {missing}: no such file; give the path of a last.pt or best.pt written by "
                          "tb3nav-train")
-    assert _snapshot(run_copy) == before
+    assert snapshot(run_copy) == before
 
     last = run_copy / "last.pt"
     last.write_bytes(last.read_bytes()[:5000])
-    truncated = _snapshot(run_copy)
+    truncated = snapshot(run_copy)
     for args in (TRAIN + [f"run_dir={run_copy}"], ["evaluate", f"checkpoint={last}"], ["probe_world_model",
                                                                                         f"checkpoint={last}"]):
         out = cli(*args, cwd=cwd)
         assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr[-3000:]
         assert out.stderr.startswith(f"error: checkpoint {last}: truncated or corrupt (")
-    assert _snapshot(run_copy) == truncated
+    assert snapshot(run_copy) == truncated
 
 
 def test_the_real_command_line_exits_2_with_one_line_and_a_traceback_only_with_tb3nav_debug(tmp_path):
     out = _cli(*TRAIN, "env.stage=7", cwd=tmp_path)
-    _one_line_error(out, "env.stage: unknown stage '7'; known stages are 1, 2, 3, 4, 5, 6")
+    one_line_error(out, "env.stage: unknown stage '7'; known stages are 1, 2, 3, 4, 5, 6")
     out = _cli("params", "env.beams=-3", cwd=tmp_path, TB3NAV_DEBUG="1")
     assert out.returncode != 0 and "Traceback" in out.stderr and "env.beams: -3 is not one of 10, 360" in out.stderr
     assert list(tmp_path.iterdir()) == []
@@ -159,29 +117,29 @@ def _immutable(path: Path) -> None:
 def test_a_read_only_runs_dir_or_an_immutable_run_dir_is_one_line(cli, run_copy, tmp_path):
     runs_root = tmp_path / "readonly"
     runs_root.mkdir()
-    before = _snapshot(run_copy)
+    before = snapshot(run_copy)
     _immutable(runs_root)
     _immutable(run_copy)
     try:
         out = cli(*TRAIN, f"runs_root={runs_root}", cwd=tmp_path)
-        _one_line_error(out, f"run_dir {runs_root}/td3/stage1-beams10-seed0: cannot create {runs_root}/td3 "
+        one_line_error(out, f"run_dir {runs_root}/td3/stage1-beams10-seed0: cannot create {runs_root}/td3 "
                              "(Operation not permitted); give a writable runs_root or run_dir")
         out = cli(*TRAIN, f"run_dir={run_copy}", cwd=tmp_path)
-        _one_line_error(out, f"run_dir {run_copy}: not writable; make it writable (chmod u+w, chattr -i) or give "
+        one_line_error(out, f"run_dir {run_copy}: not writable; make it writable (chmod u+w, chattr -i) or give "
                              "another run_dir")
     finally:
         subprocess.run(["chattr", "-i", str(runs_root), str(run_copy)])
-    assert list(runs_root.iterdir()) == [] and _snapshot(run_copy) == before
+    assert list(runs_root.iterdir()) == [] and snapshot(run_copy) == before
 
 
 def test_a_second_command_on_a_run_dir_in_use_stops_with_the_holders_pid(cli, run_copy):
-    before = _snapshot(run_copy)
+    before = snapshot(run_copy)
     with open(run_copy / LOCK_NAME, "a") as handle:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         out = cli(*TRAIN, f"run_dir={run_copy}", "train.total_env_steps=128", cwd=run_copy.parent)
-    _one_line_error(out, f"run_dir {run_copy} is in use by pid {os.getpid()}; wait for that run to end, or give "
+    one_line_error(out, f"run_dir {run_copy} is in use by pid {os.getpid()}; wait for that run to end, or give "
                          "another run_dir")
-    assert _snapshot(run_copy) == before
+    assert snapshot(run_copy) == before
 
 
 def test_a_lock_left_by_a_dead_process_is_taken_and_a_failed_claim_leaves_nothing(tmp_path):

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all report chaos bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all report study study-quick chaos bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,15 @@ test-all: $(STAMP)
 ## region, from the folders under results/
 report: $(STAMP)
 	$(PY) -m tb3nav.recipes.report $(ARGS)
+
+## The whole study from scratch (grid and budgets: conf/study_grid/full.yaml): every run through the joblib launcher,
+## 2 jobs of 1 thread, stages 4 -> 5 -> 6 as a curriculum; then the finished runs exported into results/ and the report
+study: $(STAMP)
+	$(PY) -m tb3nav.recipes.study $(ARGS)
+
+## The same path on a debug grid (conf/study_grid/quick.yaml) in minutes, all under runs/study-quick/
+study-quick: $(STAMP)
+	$(PY) -m tb3nav.recipes.study study_grid=quick $(ARGS)
 
 ## Env throughput benchmark -> results/bench_env.json (ARGS="--baseline REV": against another commit)
 bench-env: $(STAMP)

@@ -13,6 +13,7 @@ from tb3nav.platform.algorithm import Algorithm
 
 class PlainDDPG(Algorithm):
     updates_per_env_step, prefill_steps = 1.0, 1000
+    optimizer_state_keys = ("optim",)  # what a warm start (train.init_from) takes only with init_optimizers
 
     def __init__(self, cfg, env, device):
         obs, act = env.observation_spec["observation"].shape[-1], env.action_spec_unbatched.shape[-1]

@@ -270,3 +270,18 @@ def test_policy_controller_keeps_what_the_policy_needs_between_steps(exported):
         np.testing.assert_array_equal(velocity, out["velocity"])
         state, prev = out["next_state"], out["action"]
         np.testing.assert_array_equal(controller.prev_action.numpy(), prev)
+
+
+def test_the_ros2_node_of_the_deploy_page_is_the_snippet_and_imports_what_tb3nav_has():
+    """docs/deploy.md shows docs/snippets/ros2_node.py verbatim; the tb3nav names it imports exist (ROS 2 itself does
+    not install here, so the node is not run)."""
+    import ast
+    import importlib
+
+    snippet = (ROOT / "docs" / "snippets" / "ros2_node.py").read_text()
+    assert f"```python\n{snippet}```" in (ROOT / "docs" / "deploy.md").read_text()
+    imports = [node for node in ast.walk(ast.parse(snippet)) if isinstance(node, ast.ImportFrom)]
+    ours = [(node.module, alias.name) for node in imports if node.module.startswith("tb3nav") for alias in node.names]
+    assert len(ours) == 3
+    for module, name in ours:
+        assert hasattr(importlib.import_module(module), name), (module, name)

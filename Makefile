@@ -18,9 +18,10 @@ install: $(STAMP)
 train: $(STAMP)
 	$(PY) -m tb3nav.recipes.train $(ARGS)
 
-## The test suite without the `slow` marker (what CI runs).
+## The test suite without the `slow` marker (what CI runs), one pytest worker per core (each test uses one thread;
+## a file's tests stay on one worker, so its module fixtures are built once).
 test: $(STAMP)
-	WANDB_MODE=offline $(PY) -m pytest -q -m "not slow" $(ARGS)
+	WANDB_MODE=offline $(PY) -m pytest -q -m "not slow" -n auto --dist loadfile $(ARGS)
 
 test-all: $(STAMP)
 	WANDB_MODE=offline $(PY) -m pytest -q $(ARGS)

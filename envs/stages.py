@@ -193,6 +193,37 @@ def _box(d: dict) -> Box:
     )
 
 
+def _cylinder(d: dict) -> Cylinder:
+    return Cylinder(
+        name=d["name"],
+        center=(float(d["center"][0]), float(d["center"][1])),
+        radius=float(d["radius"]),
+        height=float(d["height"]),
+        z_center=float(d.get("z_center", d["height"] / 2)),
+        static=bool(d.get("static", True)),
+    )
+
+
+_OBSTACLE_BUILDERS = {"box": _box, "cylinder": _cylinder}
+
+
+def _obstacle(key: str, d: dict) -> Box | Cylinder:
+    if d["type"] not in _OBSTACLE_BUILDERS:  # pragma: no cover - data error
+        raise ValueError(f"stages.json stage {key}: unknown obstacle type {d['type']!r}")
+    return _OBSTACLE_BUILDERS[d["type"]](d)
+
+
+def _goal_rule(key: str, g: dict) -> GoalRule:
+    """The stage's goal rule from its stages.json ``goals`` entry (regions' corners sorted into (x0, x1, y0, y1))."""
+    if g["type"] == "uniform_box":
+        return GoalRule("uniform_box", boxes=((g["x"][0], g["x"][1], g["y"][0], g["y"][1]),))
+    if g["type"] == "regions":
+        return GoalRule("regions", boxes=tuple((*sorted(r["x"]), *sorted(r["y"])) for r in g["regions"]))
+    if g["type"] == "list":
+        return GoalRule("list", points=tuple((float(p[0]), float(p[1])) for p in g["points"]))
+    raise ValueError(f"stages.json stage {key}: unknown goal rule {g['type']!r}")  # pragma: no cover - data error
+
+
 @functools.lru_cache(maxsize=None)
 def load_stage(name: str | int) -> Stage:
     """Load a stage by name (``"1"``, ``1`` or ``"stage1"``).
@@ -207,46 +238,15 @@ def load_stage(name: str | int) -> Stage:
             f"env.stage: unknown stage {name!r}; known stages are {', '.join(known_stages())} (or 'stage1'...'stage6')"
         )
     s = stages[key]
-    walls = tuple(_box(w) for w in s["arena"])
-    obstacles: list[Box | Cylinder] = []
-    for o in s["obstacles"]:
-        if o["type"] == "box":
-            obstacles.append(_box(o))
-        elif o["type"] == "cylinder":
-            obstacles.append(
-                Cylinder(
-                    name=o["name"],
-                    center=(float(o["center"][0]), float(o["center"][1])),
-                    radius=float(o["radius"]),
-                    height=float(o["height"]),
-                    z_center=float(o.get("z_center", o["height"] / 2)),
-                    static=bool(o.get("static", True)),
-                )
-            )
-        else:  # pragma: no cover - data error
-            raise ValueError(f"stages.json stage {key}: unknown obstacle type {o['type']!r}")
-    g = s["goals"]
-    if g["type"] == "uniform_box":
-        rule = GoalRule("uniform_box", boxes=((g["x"][0], g["x"][1], g["y"][0], g["y"][1]),))
-    elif g["type"] == "regions":
-        boxes = []
-        for r in g["regions"]:
-            (x0, x1), (y0, y1) = sorted(r["x"]), sorted(r["y"])
-            boxes.append((x0, x1, y0, y1))
-        rule = GoalRule("regions", boxes=tuple(boxes))
-    elif g["type"] == "list":
-        rule = GoalRule("list", points=tuple((float(p[0]), float(p[1])) for p in g["points"]))
-    else:  # pragma: no cover - data error
-        raise ValueError(f"stages.json stage {key}: unknown goal rule {g['type']!r}")
     interior = s["interior"]
     return Stage(
         key=key,
         description=s["name"],
-        walls=walls,
-        obstacles=tuple(obstacles),
+        walls=tuple(_box(w) for w in s["arena"]),
+        obstacles=tuple(_obstacle(key, o) for o in s["obstacles"]),
         interior=(interior["x"][0], interior["x"][1], interior["y"][0], interior["y"][1]),
         start_pose=tuple(float(v) for v in s["start_pose"]),
-        goals=rule,
+        goals=_goal_rule(key, s["goals"]),
         max_steps=int(s["max_steps"]["test"]),
     )
 

@@ -334,7 +334,31 @@ class DreamerV3(Algorithm):
         """TorchRL's world-model, actor and value losses, combined with the replay value loss (Hafner et al. 2023,
         sec. 3 and appendix); sets ``model_loss``, ``actor_loss`` and ``value_loss``."""
         cfg = self.cfg
-        self.model_loss = PartWeightedModelLoss(
+        self.model_loss = self._build_model_loss(part_weights)
+        self.actor_loss = self._build_actor_loss()
+        self.value_loss = DreamerV3ValueLoss(
+            self.critic,
+            value_loss="two_hot",
+            discount_loss=True,
+            num_value_bins=cfg.num_bins,
+            actor_loss=self.actor_loss,
+            slow_critic_regularization=cfg.slow_critic_regularization,
+        )
+        loss = DreamerV3Loss(
+            self.model_loss,
+            self.actor_loss,
+            self.value_loss,
+            replay_value_loss_weight=cfg.replay_value_loss_weight,
+            continuation_horizon=1.0 / (1.0 - cfg.discount),
+            lmbda=cfg.lmbda,
+        )
+        return loss.to(self.device)  # the losses' two-hot bins and return statistics
+
+    def _build_model_loss(self, part_weights: Mapping[str, tuple[slice, float]]) -> PartWeightedModelLoss:
+        """The world-model loss: KL-balanced dynamics and representation terms, symlog L2 reconstruction weighted
+        per observation part, two-hot reward, continuation."""
+        cfg = self.cfg
+        model_loss = PartWeightedModelLoss(
             self.parts.world_model,
             part_weights=part_weights,
             lambda_kl=1.0,
@@ -355,8 +379,13 @@ class DreamerV3(Algorithm):
             # The replay value loss trains the representation too (DreamerV3Loss requires it).
             detach_output=False,
         )
-        self.model_loss.set_keys(pixels=cfg.observation_key, reco_pixels="reco_observation")
-        self.actor_loss = DreamerV3ActorLoss(
+        model_loss.set_keys(pixels=cfg.observation_key, reco_pixels="reco_observation")
+        return model_loss
+
+    def _build_actor_loss(self) -> DreamerV3ActorLoss:
+        """The actor loss over imagined rollouts, with return normalisation and a TD(lambda) value estimator."""
+        cfg = self.cfg
+        actor_loss = DreamerV3ActorLoss(
             self.actor,
             self.critic,
             self.imagination_env,
@@ -371,24 +400,8 @@ class DreamerV3(Algorithm):
             return_normalization_min_scale=cfg.return_norm_min_scale,
         )
         # gamma = 1: the discount lives in the continuation probabilities (module docstring).
-        self.actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=cfg.lmbda)
-        self.value_loss = DreamerV3ValueLoss(
-            self.critic,
-            value_loss="two_hot",
-            discount_loss=True,
-            num_value_bins=cfg.num_bins,
-            actor_loss=self.actor_loss,
-            slow_critic_regularization=cfg.slow_critic_regularization,
-        )
-        loss = DreamerV3Loss(
-            self.model_loss,
-            self.actor_loss,
-            self.value_loss,
-            replay_value_loss_weight=cfg.replay_value_loss_weight,
-            continuation_horizon=1.0 / (1.0 - cfg.discount),
-            lmbda=cfg.lmbda,
-        )
-        return loss.to(self.device)  # the losses' two-hot bins and return statistics
+        actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=1.0, lmbda=cfg.lmbda)
+        return actor_loss
 
     def _build_optimizer(self) -> DreamerV3Optimizer:
         """One LaProp + AGC optimiser with three parameter groups (model, actor, critic) that partition the loss's

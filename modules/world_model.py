@@ -123,16 +123,8 @@ def _next(key: NestedKey) -> tuple:
     return ("next", *key) if isinstance(key, tuple) else ("next", key)
 
 
-def build_world_model(
-    obs_dim: int, action_dim: int, sizes: WorldModelSizes, *, observation_key: NestedKey = "observation"
-) -> WorldModelParts:
-    """Build the world model of the module docstring from the observation and action sizes."""
-    if sizes.deter % sizes.num_blocks:
-        raise ValueError(f"deter ({sizes.deter}) must be divisible by num_blocks ({sizes.num_blocks})")
-    feature_dim = sizes.feature_dim
-    encoder = build_observation_encoder(
-        obs_dim, depth=sizes.encoder_layers, num_cells=sizes.encoder_units, norm_eps=sizes.norm_eps
-    )
+def _build_rssm(action_dim: int, sizes: WorldModelSizes) -> tuple[RSSMPriorV3, RSSMPosteriorV3]:
+    """The recurrent state-space model: the prior (block GRU and dynamics predictor) and the posterior."""
     prior = RSSMPriorV3(
         action_shape=(action_dim,),
         action_dim=action_dim,
@@ -158,38 +150,63 @@ def build_world_model(
         norm_eps=sizes.norm_eps,
         unimix=sizes.unimix,
     )
-    decoder = build_observation_decoder(
-        feature_dim, obs_dim, depth=sizes.decoder_layers, num_cells=sizes.decoder_units, norm_eps=sizes.norm_eps
-    )
+    return prior, posterior
+
+
+def _build_heads(sizes: WorldModelSizes) -> tuple[DreamerV3MLP, SymExpTwoHot, DreamerV3MLP]:
+    """The reward head with its two-hot decoder and the continuation head, both reading the model state."""
     # outscale=0: the reward and value heads start predicting exactly 0 (DreamerV3's zero-initialised output layers).
     reward_net = DreamerV3MLP(
-        feature_dim, sizes.num_bins, depth=sizes.head_layers, num_cells=sizes.head_units, outscale=0.0,
+        sizes.feature_dim, sizes.num_bins, depth=sizes.head_layers, num_cells=sizes.head_units, outscale=0.0,
         norm_eps=sizes.norm_eps,
     )
-    reward_decoder = SymExpTwoHot(sizes.num_bins)
     continuation_net = DreamerV3MLP(
-        feature_dim, 1, depth=sizes.head_layers, num_cells=sizes.head_units, norm_eps=sizes.norm_eps
+        sizes.feature_dim, 1, depth=sizes.head_layers, num_cells=sizes.head_units, norm_eps=sizes.norm_eps
     )
+    return reward_net, SymExpTwoHot(sizes.num_bins), continuation_net
+
+
+def _world_model_sequence(parts: WorldModelParts, observation_key: NestedKey) -> TensorDictSequential:
+    """The networks of ``parts`` wired by tensordict keys: observation -> posterior rollout -> reconstruction,
+    reward and continuation."""
     M = TensorDictModule
-    world_model = TensorDictSequential(
+    return TensorDictSequential(
         M(symlog, [_next(observation_key)], [("next", "symlog_observation")]),
-        M(encoder, [("next", "symlog_observation")], [("next", "encoded_latents")]),
+        M(parts.encoder, [("next", "symlog_observation")], [("next", "encoded_latents")]),
         # These exact keys select RSSMRolloutV3's tensor fast path (and its compiled scan).
         RSSMRolloutV3(
-            M(prior, ["state", "belief", "action"], [("next", "prior_logits"), ("next", "state"), ("next", "belief")]),
-            M(posterior, [("next", "belief"), ("next", "encoded_latents")],
+            M(parts.prior, ["state", "belief", "action"],
+              [("next", "prior_logits"), ("next", "state"), ("next", "belief")]),
+            M(parts.posterior, [("next", "belief"), ("next", "encoded_latents")],
               [("next", "posterior_logits"), ("next", "state")]),
             reset_key="is_init",
         ),
-        M(decoder, [("next", "state"), ("next", "belief")], [("next", "reco_symlog_observation")]),
+        M(parts.decoder, [("next", "state"), ("next", "belief")], [("next", "reco_symlog_observation")]),
         M(symexp, [("next", "reco_symlog_observation")], [("next", "reco_observation")]),
-        M(reward_net, [("next", "belief"), ("next", "state")], [("next", "reward_logits")]),
-        M(reward_decoder, [("next", "reward_logits")], [("next", "reward")]),
-        M(continuation_net, [("next", "belief"), ("next", "state")], [("next", "continue_pred")]),
+        M(parts.reward_net, [("next", "belief"), ("next", "state")], [("next", "reward_logits")]),
+        M(parts.reward_decoder, [("next", "reward_logits")], [("next", "reward")]),
+        M(parts.continuation_net, [("next", "belief"), ("next", "state")], [("next", "continue_pred")]),
     )
-    return WorldModelParts(
-        world_model, encoder, prior, posterior, decoder, reward_net, reward_decoder, continuation_net
+
+
+def build_world_model(
+    obs_dim: int, action_dim: int, sizes: WorldModelSizes, *, observation_key: NestedKey = "observation"
+) -> WorldModelParts:
+    """Build the world model of the module docstring from the observation and action sizes."""
+    if sizes.deter % sizes.num_blocks:
+        raise ValueError(f"deter ({sizes.deter}) must be divisible by num_blocks ({sizes.num_blocks})")
+    # Built in this order so that a seed gives the same initial weights as ever.
+    encoder = build_observation_encoder(
+        obs_dim, depth=sizes.encoder_layers, num_cells=sizes.encoder_units, norm_eps=sizes.norm_eps
     )
+    prior, posterior = _build_rssm(action_dim, sizes)
+    decoder = build_observation_decoder(
+        sizes.feature_dim, obs_dim, depth=sizes.decoder_layers, num_cells=sizes.decoder_units, norm_eps=sizes.norm_eps
+    )
+    reward_net, reward_decoder, continuation_net = _build_heads(sizes)
+    parts = WorldModelParts(None, encoder, prior, posterior, decoder, reward_net, reward_decoder, continuation_net)
+    parts.world_model = _world_model_sequence(parts, observation_key)
+    return parts
 
 
 def build_imagination_env(

@@ -34,7 +34,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tb3nav.platform.files import atomic_write_text
 
-__all__ = ["EpisodeRecord", "EvaluationResult", "robot_quotas", "evaluate_policy", "OUTCOMES"]
+__all__ = ["EpisodeRecord", "EvaluationResult", "robot_quotas", "evaluate_policy", "write_evaluation",
+           "OUTCOMES"]
 
 #: Outcome flags written by the env at the step that ends an episode, in precedence order.
 OUTCOMES = ("success", "collision", "timeout")
@@ -90,6 +91,16 @@ class EvaluationResult:
         return csv_path, json_path
 
 
+def write_evaluation(result: EvaluationResult, source: Path, out: str | os.PathLike | None,
+                     extra: dict[str, Any]) -> tuple[Path, dict[str, Any]]:
+    """Write an evaluation of the policy file ``source`` as ``<out>.csv`` and ``<out>.json`` (default ``out``:
+    ``evaluate_<source name>`` next to it); returns the stem and the summary with ``extra`` and both paths, as
+    ``tb3nav-evaluate`` prints it."""
+    stem = Path(out) if out else source.with_name(f"evaluate_{source.stem}")
+    csv_path, json_path = result.write(stem, extra=extra)
+    return stem, {**result.summary(), **extra, "csv": str(csv_path), "json": str(json_path)}
+
+
 def robot_quotas(episodes: int, num_robots: int) -> list[int]:
     """Episodes each robot contributes: ``episodes // R`` each, one more for the first ``episodes % R`` robots."""
     if episodes < 1:
@@ -131,31 +142,38 @@ def evaluate_policy(
     counted = [0] * num_robots
     result = EvaluationResult()
     td = env.reset()
-    if frames is not None and len(frames) < max_frames:
-        frames.append(env.render())
+    _capture(env, frames, max_frames)
     step = 0
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         while any(c < q for c, q in zip(counted, quotas)):
             if max_env_steps is not None and step >= max_env_steps:
                 raise RuntimeError(f"evaluation did not finish {episodes} episodes within {max_env_steps} env steps")
-            td = policy(td)
-            td, td_next = env.step_and_maybe_reset(td)
+            td, td_next = env.step_and_maybe_reset(policy(td))
             step += 1
-            nxt = td["next"]
-            if frames is not None and len(frames) < max_frames:
-                frames.append(env.render())
-            for robot in nxt["done"].reshape(num_robots).nonzero().flatten().tolist():
-                if counted[robot] >= quotas[robot]:
-                    continue
-                counted[robot] += 1
-                result.episodes.append(
-                    EpisodeRecord(
-                        robot=robot,
-                        outcome=_outcome(nxt, robot),
-                        length=int(nxt["step_count"][robot].item()),
-                        episode_return=float(nxt["episode_reward"][robot].item()),
-                        end_step=step,
-                    )
-                )
+            _capture(env, frames, max_frames)
+            _record_finished(td["next"], step, counted, quotas, result)
             td = td_next
     return result
+
+
+def _capture(env: EnvBase, frames: list[np.ndarray] | None, max_frames: int) -> None:
+    """Append ``env.render()`` to ``frames`` while it holds fewer than ``max_frames`` (nothing without a list)."""
+    if frames is not None and len(frames) < max_frames:
+        frames.append(env.render())
+
+
+def _record_finished(nxt, step: int, counted: list[int], quotas: list[int], result: EvaluationResult) -> None:
+    """Add to ``result`` the episodes that ended at ``step`` on robots that have not met their quota yet."""
+    for robot in nxt["done"].reshape(len(counted)).nonzero().flatten().tolist():
+        if counted[robot] >= quotas[robot]:
+            continue
+        counted[robot] += 1
+        result.episodes.append(
+            EpisodeRecord(
+                robot=robot,
+                outcome=_outcome(nxt, robot),
+                length=int(nxt["step_count"][robot].item()),
+                episode_return=float(nxt["episode_reward"][robot].item()),
+                end_step=step,
+            )
+        )

@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tb3nav.platform.policy import code_version
+    from tb3nav.platform.provenance import code_state
 
     records = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> None:
         "benchmark": "single-observation policy inference, one thread (torch.set_num_threads(1), ONNX Runtime "
                      "intra/inter-op threads 1), batch 1, raw inputs through the observation pipeline",
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-        "code": code_version(ROOT),
+        "code": code_state(ROOT),
         "note": args.note,
         "machine": {"platform": host.platform(), "processor": host.processor(), "cpus": os.cpu_count(),
                     "python": sys.version.split()[0], "torch": torch.__version__,

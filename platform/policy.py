@@ -18,7 +18,6 @@ preset that is the decoder, the heads, the critic, their optimiser moments and e
 from __future__ import annotations
 
 import hashlib
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -30,7 +29,8 @@ from torchrl.envs import TransformedEnv
 from tb3nav.envs.render import save_gif
 from tb3nav.platform.algorithm import Algorithm
 from tb3nav.platform.checkpoint import CHECKPOINT_FORMAT, CheckpointError, atomic_torch_save, load_checkpoint
-from tb3nav.platform.evaluation import evaluate_policy
+from tb3nav.platform.evaluation import evaluate_policy, write_evaluation
+from tb3nav.platform.provenance import code_state
 from tb3nav.platform.loop import (
     EVAL_SEED_OFFSET,
     build_algorithm,
@@ -41,7 +41,7 @@ from tb3nav.platform.loop import (
     seed_everything,
 )
 
-__all__ = ["POLICY_FORMAT", "POLICY_NAME", "MAX_POLICY_BYTES", "RestoredPolicy", "code_version", "file_sha256",
+__all__ = ["POLICY_FORMAT", "POLICY_NAME", "MAX_POLICY_BYTES", "RestoredPolicy", "file_sha256",
            "evaluate_checkpoint", "find_policy_source", "restore_policy", "save_policy"]
 
 POLICY_FORMAT = "tb3nav-policy-v1"
@@ -51,23 +51,6 @@ POLICY_NAME = "policy.pt"
 MAX_POLICY_BYTES = 20 * 1024 * 1024
 #: What a folder is searched for, in this order: a small policy, the best evaluation, the last checkpoint.
 _SOURCES = (POLICY_NAME, "best.pt", "last.pt")
-
-
-def code_version(root: str | Path | None = None) -> dict[str, Any]:
-    """``{"commit": <sha> | None, "dirty": bool | None}`` of the git tree holding this package (``None`` outside
-    git or without a ``git`` command). ``dirty``: tracked files differ from the commit."""
-    root = Path(root) if root is not None else Path(__file__).resolve().parent
-
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return done.stdout if done.returncode == 0 else None
-
-    commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no")
-    return {"commit": commit.strip() if commit else None, "dirty": bool(status.strip()) if status is not None else None}
 
 
 def file_sha256(path: str | Path) -> str:
@@ -155,7 +138,7 @@ def save_policy(checkpoint: str | Path, out: str | Path | None = None) -> Path:
             "config": state["config"],
             "eval_policy": policy_state,
             "env_transforms": state["env_transforms"],
-            "code": code_version(),
+            "code": code_state(),
             "source": {"path": str(source), "sha256": file_sha256(source),
                        "env_steps": int(state["loop"]["env_steps"]), "code": state.get("code")},
         }
@@ -198,11 +181,9 @@ def evaluate_checkpoint(
         result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames)
     finally:
         env.close()
-    stem = Path(out) if out is not None else path.parent / f"evaluate_{path.stem}"
     extra = {"checkpoint": str(path), "env_steps": restored.env_steps, "seed": seed,
              "env": OmegaConf.to_container(cfg.env, resolve=True)}
-    csv_path, json_path = result.write(stem, extra=extra)
-    summary = {**result.summary(), **extra, "csv": str(csv_path), "json": str(json_path)}
+    stem, summary = write_evaluation(result, path, out, extra)
     if frames:
         summary["gif"] = str(save_gif(frames, stem.with_suffix(".gif")))
     return summary

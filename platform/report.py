@@ -23,7 +23,6 @@ import json
 import os
 import re
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,12 +32,12 @@ import yaml
 
 from tb3nav.platform.metrics import STEP_KEY, read_jsonl
 from tb3nav.platform.policy import save_policy
+from tb3nav.platform.provenance import CODE_PATHS, SOURCE_REPO, code_state, git
 
 __all__ = [
     "export_run",
     "plot_success_curve",
     "first_reaching",
-    "code_provenance",
     "stale_reason",
     "RunRecord",
     "read_run",
@@ -58,12 +57,8 @@ __all__ = [
 
 #: The success rate whose first crossing the report tabulates ("env steps to reach 90 %", issue 18).
 REACH_SUCCESS = 0.9
-#: The folders whose changes make a result stale: the env, the algorithms and the loop.
-CODE_PATHS = ("envs", "modules", "platform")
 #: The name of a results folder: ``results/<algo>/stage<k>-beams<b>-seed<s>/``.
 RUN_FOLDER = re.compile(r"stage(?P<stage>\d+)-beams(?P<beams>\d+)-seed(?P<seed>\d+)")
-#: The repository this module was loaded from (where an export reads its commit).
-SOURCE_REPO = Path(__file__).resolve().parents[1]
 
 
 def first_reaching(rows: list[dict[str, Any]], target: float = REACH_SUCCESS) -> dict[str, Any] | None:
@@ -107,27 +102,13 @@ def plot_success_curve(rows: list[dict[str, Any]], path: str | os.PathLike, titl
 # ----------------------------------------------------------------------------------------------------- provenance
 
 
-def _git(repo: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, check=False)
-
-
-def code_provenance(repo: str | os.PathLike = SOURCE_REPO) -> dict[str, Any]:
-    """``{"code_commit": HEAD or None, "code_dirty": bool or None}`` of ``repo``. Dirty means uncommitted changes
-    in :data:`CODE_PATHS` only: an export always dirties ``results/`` itself, which decides no number."""
-    head = _git(Path(repo), "rev-parse", "HEAD")
-    if head.returncode != 0:
-        return {"code_commit": None, "code_dirty": None}
-    status = _git(Path(repo), "status", "--porcelain", "--", *CODE_PATHS)
-    return {"code_commit": head.stdout.strip(), "code_dirty": bool(status.stdout.strip())}
-
-
 def stale_reason(commit: str | None, dirty: bool | None, repo: str | os.PathLike) -> str | None:
     """Why a result made at ``commit`` would not be reproduced by ``repo``'s HEAD, or ``None`` if it would."""
     if not commit:
         return "no code commit recorded"
     if dirty:
         return f"exported from uncommitted changes in {', '.join(CODE_PATHS)} (at {commit[:7]})"
-    diff = _git(Path(repo), "diff", "--quiet", commit, "HEAD", "--", *CODE_PATHS)
+    diff = git(repo, "diff", "--quiet", commit, "HEAD", "--", *CODE_PATHS)
     if diff.returncode == 0:
         return None
     if diff.returncode == 1:
@@ -167,7 +148,7 @@ def export_run(run_dir: str | os.PathLike, results_root: str | os.PathLike = "re
         rates = [r["time/updates_per_s"] for r in throughput if "time/updates_per_s" in r]
         summary["updates_per_s"] = sum(rates) / len(rates) if rates else None
     if not summary.get("code_commit"):
-        summary.update(code_provenance(repo))
+        summary.update({f"code_{key}": value for key, value in code_state(repo).items()})
     summary["exported_at"] = _utc_now()
     out.mkdir(parents=True, exist_ok=True)
     (out / "eval.json").write_text(json.dumps(summary, indent=1))
@@ -221,7 +202,7 @@ def _exported_at(summary: Mapping[str, Any], folder: Path, repo: Path) -> float:
     touched the folder, else its modification time."""
     if summary.get("exported_at"):
         return float(calendar.timegm(time.strptime(summary["exported_at"], "%Y-%m-%dT%H:%M:%SZ")))
-    logged = _git(repo, "log", "-1", "--format=%ct", "--", str(folder.resolve()))
+    logged = git(repo, "log", "-1", "--format=%ct", "--", str(folder.resolve()))
     if logged.returncode == 0 and logged.stdout.strip():
         return float(logged.stdout.strip())
     return (folder / "eval.json").stat().st_mtime
@@ -263,7 +244,7 @@ def collect_runs(results_root: str | os.PathLike = "results", repo: str | os.Pat
     one holding ``results_root``)."""
     root = Path(results_root)
     if repo is None:
-        top = _git(root, "rev-parse", "--show-toplevel")
+        top = git(root, "rev-parse", "--show-toplevel")
         repo = Path(top.stdout.strip()) if top.returncode == 0 else root
     folders = sorted(p.parent for p in root.glob("*/*/eval.json") if RUN_FOLDER.fullmatch(p.parent.name))
     return [read_run(folder, repo, reach) for folder in folders]

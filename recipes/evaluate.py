@@ -24,6 +24,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from tb3nav.platform.cli import user_errors
 from tb3nav.platform.config import as_schema, require, require_int
+from tb3nav.platform.evaluation import write_evaluation
 from tb3nav.platform.exported import FORMATS, evaluate_exported
 from tb3nav.platform.policy import evaluate_checkpoint
 
@@ -84,9 +85,7 @@ def _evaluate_exported_file(cfg: DictConfig, env: dict[str, Any]) -> dict[str, A
     require(path.is_file(), "checkpoint", str(path), "no such file; give a file written by tb3nav-export")
     result = evaluate_exported(path, episodes=cfg.episodes, num_robots=cfg.num_robots, seed=cfg.seed,
                                env_overrides=env)
-    stem = Path(cfg.out) if cfg.out else path.with_name(f"evaluate_{path.stem}")
-    csv_path, json_path = result.write(stem, extra={"checkpoint": str(path), "seed": cfg.seed})
-    return {**result.summary(), "checkpoint": str(path), "csv": str(csv_path), "json": str(json_path)}
+    return write_evaluation(result, path, cfg.out, {"checkpoint": str(path), "seed": cfg.seed})[1]
 
 
 def main() -> None:

@@ -74,7 +74,8 @@ def export(cfg: DictConfig) -> dict:
     _validate(cfg)  # before the heavy imports: a bad option fails at once
     from tb3nav.platform.deploy import deployable_policy
     from tb3nav.platform.exported import ExportedPolicy, action_differences, export_files, manifest_of, record_steps
-    from tb3nav.platform.policy import code_version, file_sha256, find_policy_source, restore_policy
+    from tb3nav.platform.policy import file_sha256, find_policy_source, restore_policy
+    from tb3nav.platform.provenance import code_state
 
     source = find_policy_source(cfg.checkpoint)
     restored = restore_policy(source, num_robots=cfg.parity_robots, seed=cfg.seed)
@@ -82,7 +83,7 @@ def export(cfg: DictConfig) -> dict:
         module = deployable_policy(restored.env, restored.algo.eval_policy)
         sha = file_sha256(source)
         origin = restored.metadata.get("source") or {}
-        metadata = {"code": code_version(),
+        metadata = {"code": code_state(),
                     "source": {"path": str(source), "sha256": sha, "training_checkpoint": origin or None}}
         config = OmegaConf.to_container(restored.cfg, resolve=True)
         manifest = manifest_of(module, config, restored.env, metadata)

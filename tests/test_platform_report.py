@@ -11,12 +11,12 @@ import yaml
 
 from conftest import LINEAR_STEERING_CFG, compose_config, debug_overrides
 from tb3nav.platform.loop import train
+from tb3nav.platform.provenance import code_state
 from tb3nav.platform.report import (
     Cell,
     StudyConfig,
     bootstrap_ci,
     build_cells,
-    code_provenance,
     collect_runs,
     export_run,
     first_reaching,
@@ -89,13 +89,14 @@ def test_export_run_writes_the_results_folder_with_its_code_commit(tmp_path, cod
     assert record.stale is None and record.final_success == summary["success_rate"]
 
 
-def test_code_provenance_sees_uncommitted_code_but_not_results(code_repo):
+def test_code_state_sees_uncommitted_code_but_not_results(code_repo):
     (code_repo / "results").mkdir()
     (code_repo / "results" / "x.json").write_text("{}")
-    assert code_provenance(code_repo)["code_dirty"] is False
+    assert code_state(code_repo) == {"commit": git(code_repo, "rev-parse", "HEAD"), "dirty": False}
     (code_repo / "modules" / "net.py").write_text("v2\n")
-    assert code_provenance(code_repo)["code_dirty"] is True
-    assert code_provenance(code_repo.parent) == {"code_commit": None, "code_dirty": None}  # not a repository
+    assert code_state(code_repo)["dirty"] is True
+    assert code_state(code_repo, paths=("docs",))["dirty"] is False  # the folders are the caller's
+    assert code_state(code_repo.parent) == {"commit": None, "dirty": None}  # not a repository
 
 
 def test_stale_when_code_changed_since_the_commit(code_repo):

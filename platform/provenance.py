@@ -1,0 +1,35 @@
+"""Which code made a file: the git commit of the source tree, and whether the folders that decide the numbers held
+uncommitted changes then (``results/`` and the docs decide none, so their changes do not count)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["CODE_PATHS", "SOURCE_REPO", "code_state", "git"]
+
+#: The folders whose code decides a result: the env, the algorithms and the loop.
+CODE_PATHS = ("envs", "modules", "platform")
+#: The repository this package was loaded from.
+SOURCE_REPO = Path(__file__).resolve().parents[1]
+
+
+def git(repo: str | os.PathLike, *args: str) -> subprocess.CompletedProcess:
+    """``git -C repo args``; a missing ``git`` command or a hung call reads as a failed call (return code 127)."""
+    try:
+        return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=30,
+                              check=False)
+    except (OSError, subprocess.TimeoutExpired):
+        return subprocess.CompletedProcess(["git", *args], 127, "", "")
+
+
+def code_state(repo: str | os.PathLike = SOURCE_REPO, paths: Sequence[str] = CODE_PATHS) -> dict:
+    """``{"commit": HEAD or None, "dirty": bool or None}`` of ``repo`` (``None``\\s outside a git checkout).
+    ``dirty``: changed or new (not ignored) files under ``paths``, relative to the repository root."""
+    head = git(repo, "rev-parse", "HEAD")
+    if head.returncode != 0:
+        return {"commit": None, "dirty": None}
+    status = git(repo, "status", "--porcelain", "--", *paths)
+    return {"commit": head.stdout.strip(), "dirty": bool(status.stdout.strip()) if status.returncode == 0 else None}

@@ -63,6 +63,20 @@ _CHOICES: dict[str, tuple] = {
 }
 
 
+#: The action's box (low, high): linear in [0, 1], angular in [-1, 1], as the study's policy outputs it.
+_ACTION_BOX = ([0.0, -1.0], [1.0, 1.0])
+#: Each observation part's box. Both normalisations map into them: ``scaled`` by construction, ``tanh`` because
+#: every raw value is non-negative (ranges, distance, linear action) or signed (angle, angular action).
+_PART_BOXES = {"lidar": (0.0, 1.0), "goal": _ACTION_BOX, "prev_action": _ACTION_BOX}
+
+
+def _bounded(low, high, n: int, width: int, device: torch.device) -> Bounded:
+    """An ``[n, width]`` float32 box from scalar or per-column bounds."""
+    lo = torch.as_tensor(low, dtype=torch.float32, device=device).expand(width).clone()
+    hi = torch.as_tensor(high, dtype=torch.float32, device=device).expand(width).clone()
+    return Bounded(lo.expand(n, width), hi.expand(n, width), (n, width), dtype=torch.float32, device=device)
+
+
 @dataclass
 class NavEnvConfig:
     """Every option of the navigation env (also the Hydra schema of the ``env`` config group).
@@ -239,8 +253,7 @@ class TurtleBot3NavEnv(EnvBase):
         self._velocity_scale = torch.tensor(
             [cfg.max_linear_velocity, cfg.max_angular_velocity], dtype=torch.float64, device=dev
         )
-        self._action_low = torch.tensor([0.0, -1.0], device=dev)
-        self._action_high = torch.tensor([1.0, 1.0], device=dev)
+        self._action_low, self._action_high = (torch.tensor(bound, device=dev) for bound in _ACTION_BOX)
         # Rows: outcome 0 running, 1 success, 2 collision, 3 timeout; columns: OUTCOME_COLUMNS.
         timeout_ends = "terminated" if cfg.timeout == "terminate" else "truncated"
         ends = ((), ("success", "terminated", "done"), ("collision", "terminated", "done"),
@@ -252,53 +265,19 @@ class TurtleBot3NavEnv(EnvBase):
 
     # ----------------------------------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
-        n, b = self.config.num_robots, self.config.beams
-        shape = self.batch_size
-        dev = self.device
-        # Both normalisations map into these boxes: ``scaled`` by construction, ``tanh`` because every raw value
-        # is non-negative (ranges, distance, linear action) or signed (angle, angular action).
-        lidar_low, lidar_high = 0.0, 1.0
-        goal_low, goal_high = [0.0, -1.0], [1.0, 1.0]
-        prev_low, prev_high = [0.0, -1.0], [1.0, 1.0]
-
-        def bounded(low, high, width):
-            lo = torch.as_tensor(low, dtype=torch.float32, device=dev).expand(width).clone()
-            hi = torch.as_tensor(high, dtype=torch.float32, device=dev).expand(width).clone()
-            return Bounded(lo.expand(n, width), hi.expand(n, width), (n, width), dtype=torch.float32, device=dev)
-
-        lidar = bounded(lidar_low, lidar_high, b)
-        goal = bounded(goal_low, goal_high, 2)
-        prev = bounded(prev_low, prev_high, 2)
-        obs = Bounded(
-            torch.cat([lidar.space.low, goal.space.low, prev.space.low], -1),
-            torch.cat([lidar.space.high, goal.space.high, prev.space.high], -1),
-            (n, b + 4),
-            dtype=torch.float32,
-            device=dev,
-        )
-        flag = lambda: Categorical(2, (n, 1), dtype=torch.bool, device=dev)  # noqa: E731
-        self.observation_spec = Composite(
-            observation=obs,
-            lidar=lidar,
-            goal=goal,
-            prev_action=prev,
-            success=flag(),
-            collision=flag(),
-            timeout=flag(),
-            shape=shape,
-            device=dev,
-        )
-        self.action_spec = Bounded(
-            torch.tensor([0.0, -1.0], device=dev).expand(n, 2),
-            torch.tensor([1.0, 1.0], device=dev).expand(n, 2),
-            (n, 2),
-            dtype=torch.float32,
-            device=dev,
-        )
+        n, b, dev = self.config.num_robots, self.config.beams, self.device
+        widths = {"lidar": b, "goal": 2, "prev_action": 2}
+        parts = {key: _bounded(*_PART_BOXES[key], n, width, dev) for key, width in widths.items()}
+        observation = Bounded(torch.cat([spec.space.low for spec in parts.values()], -1),
+                              torch.cat([spec.space.high for spec in parts.values()], -1),
+                              (n, b + 4), dtype=torch.float32, device=dev)
+        flags = {key: Categorical(2, (n, 1), dtype=torch.bool, device=dev) for key in OUTCOME_COLUMNS}
+        self.observation_spec = Composite(observation=observation, **parts, **{key: flags[key] for key in INFO_KEYS},
+                                          shape=self.batch_size, device=dev)
+        self.action_spec = _bounded(*_ACTION_BOX, n, 2, dev)
         self.reward_spec = Unbounded((n, 1), dtype=torch.float32, device=dev)
-        self.full_done_spec = Composite(
-            done=flag(), terminated=flag(), truncated=flag(), shape=shape, device=dev
-        )
+        self.full_done_spec = Composite(**{key: flags[key] for key in ("done", "terminated", "truncated")},
+                                        shape=self.batch_size, device=dev)
 
     # ----------------------------------------------------------------------------------------------- seeding
     def _set_seed(self, seed: int | None) -> None:
@@ -342,7 +321,7 @@ class TurtleBot3NavEnv(EnvBase):
             if not bool(finite.all()):
                 bad = (~finite).nonzero().flatten().tolist()
                 raise ValueError(f"action: NaN or infinite values for robots {bad}; actions must be finite")
-        return torch.minimum(torch.maximum(action, self._action_low), self._action_high)  # a new tensor
+        return torch.clamp(action, self._action_low, self._action_high)  # a new tensor
 
     # ----------------------------------------------------------------------------------------------- EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -381,7 +360,7 @@ class TurtleBot3NavEnv(EnvBase):
         self._prev_action[ids] = 0.0
         ranges = self._observe_lidar(self._start_ranges.expand(k, -1))
         self._ranges[ids] = ranges
-        return self.observation.parts(ranges, goal_polar(start, self._goals[ids]), self._prev_action[ids])
+        return self.observation.normalise(ranges, goal_polar(start, self._goals[ids]), self._prev_action[ids])
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg, task = self.config, self.task
@@ -403,7 +382,7 @@ class TurtleBot3NavEnv(EnvBase):
         else:
             hit = (self._ranges.amin(-1) < task.collision_distance) | self.sim.in_contact().to(self.device)
         outcome = (self._steps >= self.max_steps).long().mul_(3).masked_fill_(hit, 2).masked_fill_(success, 1)
-        parts = self.observation.parts(self._ranges, polar, action)
+        parts = self.observation.normalise(self._ranges, polar, action)
         return self._pack(parts, self._outcome_flags[outcome], reward=self._outcome_rewards[outcome])
 
     def _pace(self) -> None:

@@ -89,14 +89,18 @@ class ObservationPipeline(nn.Module):
         self, ranges: torch.Tensor, goal: torch.Tensor, prev_action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The three normalised parts (lidar, goal, prev_action) of :meth:`forward`, before concatenation."""
-        ranges = self.clip_ranges(ranges)
+        return self.normalise(self.clip_ranges(ranges), goal, prev_action)
+
+    def normalise(
+        self, ranges: torch.Tensor, goal: torch.Tensor, prev_action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`parts` of ranges that :meth:`clip_ranges` has already read (the env clips them once a step)."""
         goal = goal.to(torch.float32)
         prev_action = prev_action.to(torch.float32)
         if self.tanh:
             return torch.tanh(ranges), torch.tanh(goal), torch.tanh(prev_action)
-        lidar = ranges * (1.0 / self.range_max)
-        goal = torch.minimum(torch.maximum(goal * self.goal_scale, self.goal_low), self.goal_high)
-        return lidar, goal, prev_action
+        goal = torch.clamp(goal * self.goal_scale, self.goal_low, self.goal_high)
+        return ranges * (1.0 / self.range_max), goal, prev_action
 
     def forward(self, ranges: torch.Tensor, goal: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         lidar, goal, prev = self.parts(ranges, goal, prev_action)

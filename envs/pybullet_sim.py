@@ -235,9 +235,7 @@ class PyBulletSimulator(NavSimulator):
         )
         self._build_world()
         self._poses = torch.zeros(self.num_robots, 3, dtype=torch.float64)
-        # rayTestBatch's C-contiguous float64 inputs, [N, B, 3], refilled by every scan
-        self._ray_from = torch.full((self.num_robots, self.beam_angles.numel(), 3), self._scan_z, dtype=torch.float64)
-        self._ray_to = self._ray_from.clone()
+        self._init_ray_tables()
         self._body_synced = torch.zeros(self.num_robots, dtype=torch.bool)  # kinematic: robot body at the pose?
         self._clearance_cache: torch.Tensor | None = None
         self._origins: tuple[torch.Tensor, ...] | None = None
@@ -458,19 +456,36 @@ class PyBulletSimulator(NavSimulator):
             self._origins = geometry.lidar_origins(self._poses, self.facts)
         return self._origins
 
-    def scan(self) -> torch.Tensor:
-        ox, oy, _, _ = self._lidar_origins()
+    def _init_ray_tables(self) -> None:
+        """The constant tables of :meth:`scan`, which writes every ray's two end points with one batched matrix
+        product. The point r metres out along a beam at angle a of a robot at (x, y, θ) is (x, y) + R(θ) q with
+        q = m + r (cos a, sin a) (m: the LIDAR's mount offset), i.e. cos θ (qx, qy) + sin θ (−qy, qx) + (x, y):
+        linear in (cos θ, sin θ, x, y). ``_ray_matrix`` ``[2, 4, B*3]`` holds those four rows for r = range_min
+        (the rays' starts) and r = range_max (their ends); ``_ray_constant`` ``[2, N, B*3]`` each copy's offset in
+        the world and the scan height."""
         n, b = self.num_robots, self.beam_angles.numel()
-        angle = self._poses[:, 2:3] + self.beam_angles
-        c, s = torch.cos(angle), torch.sin(angle)
-        wx = (ox + self._offsets[:, 0])[:, None]
-        wy = (oy + self._offsets[:, 1])[:, None]
-        ray_from, ray_to = self._ray_from, self._ray_to  # [N, B, 3]; z is the scan plane's, written once
-        torch.add(wx, c, alpha=self._range_min, out=ray_from[..., 0])
-        torch.add(wy, s, alpha=self._range_min, out=ray_from[..., 1])
-        torch.add(wx, c, alpha=self._range_max, out=ray_to[..., 0])
-        torch.add(wy, s, alpha=self._range_max, out=ray_to[..., 1])
-        fractions = torch.from_numpy(self._cast(ray_from.view(n * b, 3).numpy(), ray_to.view(n * b, 3).numpy()))
+        ca, sa = torch.cos(self.beam_angles), torch.sin(self.beam_angles)
+        mx, my = self.facts.lidar_mount[0], self.facts.lidar_mount[1]
+        tables = []
+        for r in (self._range_min, self._range_max):
+            ax, ay = mx + r * ca, my + r * sa  # [B]: the end point in the robot frame
+            zero, one = torch.zeros(b, dtype=torch.float64), torch.ones(b, dtype=torch.float64)
+            rows = [torch.stack([ax, ay, zero], -1), torch.stack([-ay, ax, zero], -1),  # times cos θ, sin θ
+                    torch.stack([one, zero, zero], -1), torch.stack([zero, one, zero], -1)]  # times x, y
+            tables.append(torch.stack(rows).reshape(4, b * 3))
+        self._ray_matrix = torch.stack(tables)  # [2, 4, B*3]: start points, end points
+        copy = torch.cat([self._offsets, torch.full((n, 1), self._scan_z, dtype=torch.float64)], -1)  # [N, 3]
+        self._ray_constant = copy.repeat(1, b).expand(2, n, b * 3).contiguous()
+        # rayTestBatch's C-contiguous float64 inputs, rewritten by every scan: [0] the rays' starts, [1] their ends
+        self._rays = torch.empty(2, n, b * 3, dtype=torch.float64)
+
+    def scan(self) -> torch.Tensor:
+        _, _, c, s = self._lidar_origins()
+        n, b = self.num_robots, self.beam_angles.numel()
+        coefficients = torch.stack([c, s, self._poses[:, 0], self._poses[:, 1]], -1)  # [N, 4]
+        torch.baddbmm(self._ray_constant, coefficients.expand(2, n, 4), self._ray_matrix, out=self._rays)
+        rays = self._rays.numpy()
+        fractions = torch.from_numpy(self._cast(rays[0].reshape(n * b, 3), rays[1].reshape(n * b, 3)))
         # A miss has fraction 1.0, i.e. range_max.
         return fractions.mul_(self._range_max - self._range_min).add_(self._range_min).view(n, b).to(torch.float32)
 

@@ -139,7 +139,7 @@ class NavSimulator(abc.ABC):
         poses = torch.as_tensor(poses, dtype=torch.float64).reshape(-1, 3)
         if ids.numel() != poses.shape[0]:
             raise ValueError(f"set_poses: {ids.numel()} ids but {poses.shape[0]} poses")
-        if ids.numel() and (ids.min() < 0 or ids.max() >= self.num_robots):
+        if ids.numel() and not 0 <= int(ids.min()) <= int(ids.max()) < self.num_robots:
             raise ValueError(f"set_poses: ids must be in [0, {self.num_robots}), got {ids.tolist()}")
         return ids, poses
 

@@ -34,8 +34,10 @@ report: $(STAMP)
 bench-env: $(STAMP)
 	$(PY) -m benchmarks.bench_env $(ARGS)
 
-## Learner speed (updates/s, replayed transitions/s) -> results/bench_learner.json
+## Learner speed (updates/s, replayed transitions/s, the matrix-product limit, vs Stable-Baselines3)
+## -> results/bench_learner.json (ARGS="--quick": 2 s per record)
 bench-learner: $(STAMP)
+	$(PY) -m pip install -q -e '.[bench]'
 	$(PY) -m benchmarks.bench_learner $(ARGS)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json

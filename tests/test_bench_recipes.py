@@ -6,8 +6,11 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
+import torch
 from PIL import Image
 
 PY = sys.executable
@@ -25,15 +28,40 @@ def _run(args, cwd):
 def test_bench_learner_writes_records(tmp_path):
     out = tmp_path / "learner.json"
     _run(["benchmarks.bench_learner", "--algos", "td3,dreamerv3", "--beams", "10", "--preset", "debug",
-          "--min-time", "0", "--min-updates", "1", "--threads", "1", "--out", str(out)], ROOT)
+          "--min-time", "0", "--min-updates", "1", "--threads", "1", "--no-sb3", "--out", str(out)], ROOT)
     records = json.loads(out.read_text())
     assert [r["algo"] for r in records] == ["td3", "dreamerv3"]
     for r in records:
         assert r["updates"] >= 1 and r["updates_per_s"] > 0 and r["transitions_per_update"] > 0
         assert r["omp_wait_policy"] == "PASSIVE"  # set by the benchmark before torch loaded (not in _run's env)
+        assert r["flops_per_update"] > 0 and r["sgemm_gflops"] == max(r["sgemm_gflops_by_size"].values())
+        assert r["roofline_ratio"] == pytest.approx(r["s_per_update"] / r["roofline_s"], rel=1e-2)
+        assert "vs_sb3" not in r
     td3, dreamer = records
     assert td3["transitions_per_update"] == td3["batch_size"]  # single transitions
     assert dreamer["transitions_per_update"] == dreamer["batch_size"] * dreamer["seq_len"]  # sequences
+
+
+def test_bench_learner_matmul_flops_count_the_products():
+    from benchmarks.bench_learner import matmul_flops
+
+    a, b = torch.randn(8, 16, requires_grad=True), torch.randn(16, 4)
+    # forward a @ b (2*8*16*4) and backward grad_a = g @ b.T (the same count); the elementwise ops are left out
+    assert matmul_flops(lambda x: (torch.relu(x @ b) * 3).sum().backward(), a) == 2 * (2 * 8 * 16 * 4)
+
+
+@pytest.mark.parametrize("name", ["sac", "td3"])
+def test_sb3_reference_trains_at_the_given_sizes(name):
+    pytest.importorskip("stable_baselines3")
+    from benchmarks.sb3_reference import make_sb3_learner
+
+    cfg = SimpleNamespace(actor_hidden=[16, 8], critic_hidden=[16, 8], batch_size=32, gamma=0.99, tau=0.005,
+                          critic_lr=1e-3, num_critics=2, actor_delay=2, policy_noise=0.2, noise_clip=0.5)
+    train, policy = make_sb3_learner(name, cfg, 14, [0.0, -1.0], [1.0, 1.0], with_policy=True)
+    before = [p.detach().clone() for p in policy.parameters()]
+    train(2)
+    widths = [m.out_features for m in policy.actor.modules() if isinstance(m, torch.nn.Linear)]
+    assert widths[:2] == [16, 8] and any(not torch.equal(a, b) for a, b in zip(before, policy.parameters()))
 
 
 def test_demo_writes_a_picture_per_stage_and_a_gif(tmp_path):

@@ -156,7 +156,7 @@ def bench_one(
         "flops_per_update": flops,
         "sgemm_gflops": sgemm,
         "sgemm_gflops_by_size": by_size,
-        "roofline_s": round(roofline_s, 5),
+        "roofline_s": float(f"{roofline_s:.4g}"),
         "roofline_ratio": round(s_per_update / roofline_s, 3) if flops else None,
         "load_average_1min": round(os.getloadavg()[0], 2),
     }

@@ -3,7 +3,7 @@
 
     python -m benchmarks.bench_learner [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
                                          [--threads auto|N[,M]] [--min-time 10] [--quick] [--no-sb3]
-                                         [--out results/bench_learner.json]
+                                         [--set algo.compile_loss=true] [--out results/bench_learner.json]
 
 Each record, one per (algo, preset, beams, threads), builds the algorithm exactly as ``tb3nav-train`` does (same
 Hydra config, shapes from the env's specs), fills its replay buffer with a random rollout of the batched env, then
@@ -96,10 +96,11 @@ def _sb3_learner(algo_name: str, cfg, algo):
 
 def bench_one(
     algo_name: str, beams: int, *, min_time: float, min_updates: int, num_robots: int, preset: str | None = None,
-    threads: int = 1, sb3: bool = True,
+    threads: int = 1, sb3: bool = True, extra: tuple[str, ...] = (),
 ) -> dict:
     torch.set_num_threads(threads)
-    overrides = [f"algo={algo_name}", f"env.beams={beams}", "env.backend=tensor", f"env.num_robots={num_robots}"]
+    overrides = [f"algo={algo_name}", f"env.beams={beams}", "env.backend=tensor", f"env.num_robots={num_robots}",
+                 *extra]
     if preset:
         overrides.append(f"train.algo_preset={preset}")
     with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
@@ -140,6 +141,7 @@ def bench_one(
     record = {
         "algo": algo_name,
         "preset": preset,
+        "overrides": list(extra),
         "beams": beams,
         "device": "cpu",
         "threads": torch.get_num_threads(),
@@ -184,6 +186,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-sb3", action="store_true", help="skip the Stable-Baselines3 reference")
     parser.add_argument("--num-robots", type=int, default=8)
     parser.add_argument("--preset", default=None, help="an algo preset, e.g. debug (smoke runs)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Hydra override for every record, e.g. algo.compile_loss=true (repeatable)")
     parser.add_argument("--out", default="results/bench_learner.json")
     args = parser.parse_args(argv)
     if not args.no_sb3 and importlib.util.find_spec("stable_baselines3") is None:
@@ -198,7 +202,7 @@ def main(argv: list[str] | None = None) -> None:
             for threads in record_threads(name, args.threads):
                 record = bench_one(name, beams, min_time=min_time, min_updates=args.min_updates,
                                    num_robots=args.num_robots, preset=args.preset, threads=threads,
-                                   sb3=not args.no_sb3)
+                                   sb3=not args.no_sb3, extra=tuple(args.set))
                 print(json.dumps(record), flush=True)
                 records.append(record)
     # omp_wait_policy: libgomp's policy as torch loaded it (PASSIVE unless the caller set another)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import io
+import warnings
 from pathlib import Path
 
 import pytest
@@ -470,3 +471,37 @@ def test_fused_adam_updates_equal_the_plain_adam_loop(name):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
             if b.grad is not None:
                 torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow  # a cold torch.compile of the loss takes minutes on 2 loaded cores; compile_loss is opt-in
+@pytest.mark.parametrize("name", ALGOS)
+def test_compiled_loss_updates_equal_the_eager_ones(name):
+    """Same math: with ``compile_loss`` the updates give the eager path's losses, gradients and weights on the same
+    batches and seed, within 1e-5 relative (three updates: TD3's actor moves on the first and third)."""
+    fast, eager = build(name, seed=0, compile_loss=True), build(name, seed=0)
+    for i in range(3):
+        torch.manual_seed(i)
+        m_fast = fast.update(random_batch(seed=i))
+        torch.manual_seed(i)
+        m_eager = eager.update(random_batch(seed=i))
+        for key, value in m_eager.items():
+            assert float(m_fast[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6, nan_ok=True), key
+        for a, b in zip(fast.loss.parameters(), eager.loss.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            if b.grad is not None:
+                torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+
+
+def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
+    from tb3nav.modules.compiled import compiled_or_eager
+
+    def broken_backend(graph, example_inputs):
+        raise RuntimeError("no C++ compiler")
+
+    fn = compiled_or_eager(lambda x: x * 2, "the test function", backend=broken_backend)
+    with pytest.warns(RuntimeWarning, match="torch.compile of the test function failed") as record:
+        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))
+    assert len(record) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))

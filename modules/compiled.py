@@ -1,0 +1,46 @@
+"""``torch.compile`` of a loss computation with an on-disk cache and a one-warning fallback to eager.
+
+The model-free updates spend about half their CPU time outside the matrix products, in the Python of TorchRL's
+losses (tensordict bookkeeping, functional calls over the stacked critics, distributions); compiling the loss's
+forward (its backward comes compiled with it, through AOTAutograd) removes most of that. The optimiser steps and
+the target update stay eager: they are fused kernels already.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+__all__ = ["CACHE_DIR", "compiled_or_eager"]
+
+#: Inductor's FX-graph and AOTAutograd caches live here between runs (unless TORCHINDUCTOR_CACHE_DIR is set), so a
+#: second run with the same shapes skips code generation.
+CACHE_DIR = Path.home() / ".cache" / "tb3nav" / "inductor"
+#: ``fallback_random``: random ops draw from ATen's generator as in eager, so a seeded compiled run samples the
+#: same actions and noise as an eager one (the same-math test and exact resume rely on it).
+INDUCTOR_OPTIONS = {"fallback_random": True}
+
+
+def compiled_or_eager(fn: Callable, what: str, backend: str | Callable = "inductor") -> Callable:
+    """``torch.compile(fn)``. If compiling fails (no C++ compiler, an unsupported construct), warn once naming
+    ``what`` and run ``fn`` eagerly from then on; the failed call is re-run eagerly, which is safe because ``fn``
+    (a loss forward) changes no state before it returns."""
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(CACHE_DIR))
+    options = INDUCTOR_OPTIONS if backend == "inductor" else None
+    current = [torch.compile(fn, backend=backend, options=options)]
+
+    def call(*args, **kwargs):
+        if current[0] is not fn:
+            try:
+                return current[0](*args, **kwargs)
+            except Exception as error:  # noqa: BLE001  any compiler failure: the eager function is always right
+                warnings.warn(f"torch.compile of {what} failed ({type(error).__name__}: {str(error)[:200]}); "
+                              "running it eagerly", RuntimeWarning, stacklevel=2)
+                current[0] = fn
+        return fn(*args, **kwargs)
+
+    return call

@@ -450,6 +450,23 @@ def test_learns_one_step_bandit(name):
     assert error() < 0.03, (initial, error())
 
 
+def assert_same_updates(fast, reference, updates: int) -> None:
+    """``updates`` updates of both on the same batches and seeds give the same metrics, weights and gradients
+    within 1e-5 relative."""
+    for i in range(updates):
+        torch.manual_seed(i)
+        m_fast = fast.update(random_batch(seed=i))
+        torch.manual_seed(i)
+        m_ref = reference.update(random_batch(seed=i))
+        assert m_fast.keys() == m_ref.keys()
+        for key, value in m_ref.items():
+            assert float(m_fast[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6, nan_ok=True), key
+        for a, b in zip(fast.loss.parameters(), reference.loss.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            if b.grad is not None:
+                torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("name", ALGOS)
 def test_fused_adam_updates_equal_the_plain_adam_loop(name):
     """Same math: the updates (fused Adam, metrics as detached tensors) give the losses, gradients and weights of
@@ -459,18 +476,7 @@ def test_fused_adam_updates_equal_the_plain_adam_loop(name):
         group = opt.param_groups[0]
         plain.optimizers[key] = torch.optim.Adam(group["params"], lr=group["lr"], foreach=False, fused=False)
     assert all(opt.defaults["fused"] for opt in fast.optimizers.values())
-    for i in range(6):
-        torch.manual_seed(i)
-        m_fast = fast.update(random_batch(seed=i))
-        torch.manual_seed(i)
-        m_plain = plain.update(random_batch(seed=i))
-        assert m_fast.keys() == m_plain.keys()
-        for key, value in m_plain.items():
-            assert float(m_fast[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6, nan_ok=True), key
-        for a, b in zip(fast.loss.parameters(), plain.loss.parameters(), strict=True):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-            if b.grad is not None:
-                torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+    assert_same_updates(fast, plain, updates=6)
 
 
 @pytest.mark.slow  # a cold torch.compile of the loss takes minutes on 2 loaded cores; compile_loss is opt-in
@@ -479,17 +485,7 @@ def test_compiled_loss_updates_equal_the_eager_ones(name):
     """Same math: with ``compile_loss`` the updates give the eager path's losses, gradients and weights on the same
     batches and seed, within 1e-5 relative (three updates: TD3's actor moves on the first and third)."""
     fast, eager = build(name, seed=0, compile_loss=True), build(name, seed=0)
-    for i in range(3):
-        torch.manual_seed(i)
-        m_fast = fast.update(random_batch(seed=i))
-        torch.manual_seed(i)
-        m_eager = eager.update(random_batch(seed=i))
-        for key, value in m_eager.items():
-            assert float(m_fast[key]) == pytest.approx(float(value), rel=1e-5, abs=1e-6, nan_ok=True), key
-        for a, b in zip(fast.loss.parameters(), eager.loss.parameters(), strict=True):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
-            if b.grad is not None:
-                torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)
+    assert_same_updates(fast, eager, updates=3)
 
 
 def test_a_failing_compiler_falls_back_to_eager_with_one_warning():

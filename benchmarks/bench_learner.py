@@ -20,8 +20,9 @@ s_per_update / roofline_s``. For SAC, TD3 and DDPG, ``sb3_updates_per_s`` is Sta
 observation/action sizes, and ``vs_sb3 = updates_per_s / sb3_updates_per_s``.
 
 These 2-core machines are shared, so the timed loop interleaves blocks of tb3nav updates, SB3 updates and the
-sgemm measurement: their ratios hold under load even where the absolute figures do not. The machine's load
-average is recorded with every record.
+sgemm measurement, and ``cpu_s_per_update``, ``cpu_roofline_ratio`` and ``cpu_vs_sb3`` repeat the figures in
+process CPU time (all threads), which other processes on the machine disturb far less than the wall clock. The
+machine's load average is recorded with every record.
 """
 
 from __future__ import annotations
@@ -65,25 +66,27 @@ def matmul_flops(update, batch, updates: int = 1) -> int:
     return int(sum(e.flops for e in prof.key_averages() if e.key in MATMUL_OPS and e.flops)) // updates
 
 
-def sgemm_rates(seconds: float = 0.2) -> dict[str, float]:
-    """GFLOP/s of ``torch.mm`` at each of :data:`SGEMM_SIZES` with the current thread count (at least ``seconds``
-    and one call per size)."""
+def sgemm_rates(seconds: float = 0.2) -> dict[str, tuple[float, float]]:
+    """(wall-clock, process-CPU-time) GFLOP/s of ``torch.mm`` at each of :data:`SGEMM_SIZES` with the current thread
+    count (at least ``seconds`` and one call per size)."""
     rates = {}
     for m, k, n in SGEMM_SIZES:
         a, b = torch.randn(m, k), torch.randn(k, n)
         torch.mm(a, b)
-        calls, start = 0, time.perf_counter()
+        calls, start, cpu = 0, time.perf_counter(), time.process_time()
         while calls < 1 or time.perf_counter() - start < seconds:
             torch.mm(a, b)
             calls += 1
-        rates[f"{m}x{k}@{k}x{n}"] = 2 * m * k * n * calls / (time.perf_counter() - start) / 1e9
+        flop = 2 * m * k * n * calls / 1e9
+        rates[f"{m}x{k}@{k}x{n}"] = (flop / (time.perf_counter() - start), flop / (time.process_time() - cpu))
     return rates
 
 
-def _timed(fn) -> float:
-    start = time.perf_counter()
+def _timed(fn) -> tuple[float, float]:
+    """(wall-clock, process CPU) seconds of ``fn()``."""
+    start, cpu = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
 def _sb3_learner(algo_name: str, cfg, algo):
@@ -118,24 +121,27 @@ def bench_one(
     finally:
         env.close()
     batch = replay.sample()
-    warmup_s = _timed(lambda: [algo.update(replay.sample()) for _ in range(2)])
+    warmup_s = _timed(lambda: [algo.update(replay.sample()) for _ in range(2)])[0]
     flops = matmul_flops(algo.update, replay.sample(), updates=int(cfg.algo.get("actor_delay", 1)))
     sb3_train = _sb3_learner(algo_name, cfg, algo) if sb3 and algo_name in MODEL_FREE else None
     if sb3_train is not None:
         sb3_train(2)  # warm-up
     block = BLOCK["model_free" if algo_name in MODEL_FREE else "dreamer"]
-    updates, seconds, sb3_updates, sb3_seconds, rates = 0, 0.0, 0, 0.0, []
+    updates, sb3_updates, rates = 0, 0, []
+    clocks, sb3_clocks = torch.zeros(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)  # (wall, CPU) s
     # Interleaved blocks: tb3nav, SB3, sgemm, so load changes hit all three alike.
-    while updates < min_updates or seconds < min_time:
-        seconds += _timed(lambda: [algo.update(replay.sample()) for _ in range(block)])
+    while updates < min_updates or clocks[0] < min_time:
+        clocks += torch.tensor(_timed(lambda: [algo.update(replay.sample()) for _ in range(block)]))
         updates += block
         if sb3_train is not None:
-            sb3_seconds += _timed(lambda: sb3_train(block))
+            sb3_clocks += torch.tensor(_timed(lambda: sb3_train(block)))
             sb3_updates += block
         rates.append(sgemm_rates(seconds=0.05 if min_time > 0 else 0.0))
-    by_size = {key: round(sorted(r[key] for r in rates)[len(rates) // 2], 2) for key in rates[0]}
+    by_size = {key: round(sorted(r[key][0] for r in rates)[len(rates) // 2], 2) for key in rates[0]}
+    cpu_sgemm = max(sorted(r[key][1] for r in rates)[len(rates) // 2] for key in rates[0])
     sgemm = max(by_size.values())
-    s_per_update = seconds / updates
+    seconds, cpu_seconds = clocks.tolist()
+    s_per_update, cpu_s_per_update = seconds / updates, cpu_seconds / updates
     roofline_s = flops / (sgemm * 1e9)
     per_update = int(batch.numel())
     record = {
@@ -160,11 +166,14 @@ def bench_one(
         "sgemm_gflops_by_size": by_size,
         "roofline_s": float(f"{roofline_s:.4g}"),
         "roofline_ratio": round(s_per_update / roofline_s, 3) if flops else None,
+        "cpu_s_per_update": round(cpu_s_per_update, 5),
+        "cpu_roofline_ratio": round(cpu_s_per_update / (flops / (cpu_sgemm * 1e9)), 3) if flops else None,
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     if sb3_train is not None:
-        sb3_rate = sb3_updates / sb3_seconds
-        record.update({"sb3_updates_per_s": round(sb3_rate, 3), "vs_sb3": round(updates / seconds / sb3_rate, 3)})
+        sb3_rate = sb3_updates / float(sb3_clocks[0])
+        record.update({"sb3_updates_per_s": round(sb3_rate, 3), "vs_sb3": round(updates / seconds / sb3_rate, 3),
+                       "cpu_vs_sb3": round(float(sb3_clocks[1]) / sb3_updates / cpu_s_per_update, 3)})
     return record
 
 

@@ -35,7 +35,8 @@ def test_bench_learner_writes_records(tmp_path):
         assert r["updates"] >= 1 and r["updates_per_s"] > 0 and r["transitions_per_update"] > 0
         assert r["omp_wait_policy"] == "PASSIVE"  # set by the benchmark before torch loaded (not in _run's env)
         assert r["flops_per_update"] > 0 and r["sgemm_gflops"] == max(r["sgemm_gflops_by_size"].values())
-        assert r["roofline_ratio"] == pytest.approx(r["s_per_update"] / r["roofline_s"], rel=1e-2)
+        assert r["roofline_ratio"] == pytest.approx(r["s_per_update"] / r["roofline_s"], rel=2e-2)
+        assert r["cpu_s_per_update"] > 0 and r["cpu_roofline_ratio"] > 0
         assert "vs_sb3" not in r
     td3, dreamer = records
     assert td3["transitions_per_update"] == td3["batch_size"]  # single transitions

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all report chaos bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all report chaos error-cases bench-env bench-learner demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,11 @@ demo: $(STAMP)
 clean-venv:
 	rm -rf $(VENV)
 
-## Exact resume under SIGKILL: a TD3 and a DreamerV3 debug run killed at 20 random moments each -> results/chaos.json
+## Exact resume under SIGKILL: TD3 and DreamerV3 debug runs killed at 20 random moments each, every algorithm on the
+## tensor and the kinematic PyBullet backend and TD3 on dynamic PyBullet 5 times each -> results/chaos.json
 chaos: $(STAMP)
 	$(PY) -m benchmarks.chaos $(ARGS)
+
+## Every user error of issue 17 as a real command line: exit status, stderr, files written -> results/error_cases.json
+error-cases: $(STAMP)
+	$(PY) -m benchmarks.error_cases $(ARGS)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import hashlib
 import os
 import shutil
 import subprocess
@@ -15,6 +14,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from benchmarks.error_cases import immutable_flag_works
+from benchmarks.error_cases import snapshot as _snapshot
 from conftest import ROOT, compose_config, debug_overrides, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
@@ -23,18 +24,6 @@ from tb3nav.platform.rundir import LOCK_NAME, RunDirectory, RunDirError
 
 PY = sys.executable
 TRAIN = ["train", "algo=td3", "experiment=debug", "logger=files"]
-
-
-def _snapshot(root: Path) -> dict[str, tuple]:
-    """Every path under ``root`` with its size, mtime and content hash."""
-    if not root.exists():
-        return {}
-    out = {}
-    for path in sorted(root.rglob("*")):
-        info = path.stat()
-        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "dir"
-        out[str(path.relative_to(root))] = (info.st_size, info.st_mtime_ns, digest)
-    return out
 
 
 def _cli(recipe: str, *args: str, cwd: Path, **env: str) -> subprocess.CompletedProcess:
@@ -150,10 +139,9 @@ def test_the_real_command_line_exits_2_with_one_line_and_a_traceback_only_with_t
 
 
 def _immutable(path: Path) -> None:
-    if os.geteuid() != 0 or shutil.which("chattr") is None:
-        pytest.skip("needs root and chattr: a chmod does not stop root")
-    if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
-        pytest.skip("this file system has no immutable flag")
+    if not immutable_flag_works(path):
+        pytest.skip("needs root, chattr and a file system with the immutable flag: a chmod does not stop root")
+    subprocess.run(["chattr", "+i", str(path)], check=True)
 
 
 def test_a_read_only_runs_dir_or_an_immutable_run_dir_is_one_line(cli, run_copy, tmp_path):

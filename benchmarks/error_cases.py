@@ -93,7 +93,7 @@ def cli_env() -> dict[str, str]:
 def cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     """``python -m tb3nav.recipes.<args[0]> args[1:]`` in ``cwd``."""
     return subprocess.run([sys.executable, "-m", f"tb3nav.recipes.{args[0]}", *args[1:]], cwd=cwd, env=cli_env(),
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)
 
 
 @dataclass

@@ -113,10 +113,13 @@ def _read(path: Path) -> dict[str, Any]:
 def restore_policy(path: str | Path, *, num_robots: int | None = None, seed: int | None = None,
                    env_overrides: Mapping[str, Any] | None = None, device: str = "cpu") -> RestoredPolicy:
     """Rebuild the env and the algorithm of a policy file, a training checkpoint, or a folder holding either (see
-    :func:`find_policy_source`). ``seed`` defaults to the training seed + ``EVAL_SEED_OFFSET`` (the training run's
-    evaluation episodes); ``env_overrides`` change the training env's options. The caller closes ``env``."""
+    :func:`find_policy_source`). ``seed`` defaults to the training seed + ``EVAL_SEED_OFFSET`` and ``num_robots`` to
+    ``train.eval_num_robots`` (the training run's evaluation episodes); ``env_overrides`` change the training env's
+    options. The caller closes ``env``."""
     path = find_policy_source(path)
     state = _read(path)
+    if num_robots is None:  # the training run's evaluation env: its episodes are what eval.json counted
+        num_robots = OmegaConf.select(OmegaConf.create(state["config"]), "train.eval_num_robots", default=None)
     if state["format"] == CHECKPOINT_FORMAT:
         run = restore_checkpoint(path, num_robots=num_robots, seed=seed, env_overrides=env_overrides, device=device)
         return RestoredPolicy(run.cfg, run.env, run.algo, run.seed, path, {}, int(run.state["loop"]["env_steps"]))

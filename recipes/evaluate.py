@@ -36,7 +36,7 @@ class EvaluateConfig:
         checkpoint: a ``last.pt`` / ``best.pt`` written by ``tb3nav-train``, a ``policy.pt``, a run or results
             folder holding one, or a file written by ``tb3nav-export`` (``.onnx``, ``.ts``).
         episodes: completed episodes to count (split evenly over the robots; see tb3nav.platform.evaluation).
-        num_robots: robots of the evaluation env (``None``: as in training).
+        num_robots: robots of the evaluation env (``None``: as in the training run's evaluations).
         seed: env seed (``None``: the training run's evaluation seed).
         env: env options replacing the training ones (``+env.stage=2``).
         device: device of the policy.

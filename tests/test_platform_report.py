@@ -215,10 +215,15 @@ def test_a_results_folder_holds_a_policy_that_reproduces_its_evaluation(tmp_path
     from tb3nav.platform.policy import evaluate_checkpoint
 
     run_dir = tmp_path / "run"
-    train(compose_config(debug_overrides(run_dir, "seed=3", "train.eval_every=0"), algo=LINEAR_STEERING_CFG))
+    # Periodic evaluations before the final one (on the same evaluation env), with fewer robots than training.
+    train(compose_config(debug_overrides(run_dir, "seed=3", "train.eval_every=128", "train.eval_num_robots=3",
+                                         "train.eval_episodes=7"), algo=LINEAR_STEERING_CFG))
+    assert len(list((run_dir / "eval").glob("step*.json"))) == 4
     out = export_run(run_dir, tmp_path / "results", repo=code_repo)
     summary = json.loads((out / "eval.json").read_text())
     again = evaluate_checkpoint(out / "policy.pt", episodes=summary["episodes"], out=tmp_path / "again")
     assert again["env_steps"] == summary["env_steps"]
-    for key in ("success_rate", "collision_rate", "timeout_rate", "mean_length"):
+    for key in ("success_rate", "collision_rate", "timeout_rate", "mean_length", "mean_return"):
         assert again[key] == summary[key], key
+    episodes = json.loads((run_dir / "eval.json").read_text())["per_episode"]
+    assert json.loads(Path(again["json"]).read_text())["per_episode"] == episodes

@@ -256,9 +256,10 @@ def chaos(case: Case, work: Path, seed: int, overrides: list[str]) -> dict[str, 
 
     A kill hits the start-up (a random moment within the reference's start-up: imports, building, loading the
     checkpoint) with probability :data:`STARTUP_KILL_SHARE`, else the training loop: kill ``i`` of ``K`` waits for a
-    metric row at or past a step drawn from the ``i``-th of ``K`` equal parts of the budget (the first row after the
-    resume point if that is later), then a random delay of up to one logging interval of the reference, so that the
-    kills spread over the whole run and land anywhere in it: collection, updates, evaluations, checkpoint writes."""
+    metric row at or past a step drawn from the ``i``-th of ``K`` equal parts of the budget (for a part before the
+    resume point: for the loop to start), then a random delay of up to one logging interval of the reference, so
+    that the kills spread over the whole run and land anywhere in it: collection, updates, evaluations, checkpoint
+    writes."""
     rng = random.Random(f"{seed}-{case.name}")
     env = _environment()
     total, log_every = _budget(overrides, "train.total_env_steps"), _budget(overrides, "logger.log_every")
@@ -273,17 +274,20 @@ def chaos(case: Case, work: Path, seed: int, overrides: list[str]) -> dict[str, 
         since, started = time.time(), time.monotonic()
         resumed_at = _checkpoint_step(run_dir) or 0
         if rng.random() < STARTUP_KILL_SHARE:
+            # Within the reference's start-up, or when the loop starts if this process got there sooner.
             phase, step, delay = "startup", None, rng.uniform(0.0, startup_s)
-            ready = lambda: time.monotonic() >= started + delay  # noqa: E731
+            ready = lambda: time.monotonic() >= started + delay or _training_started(run_dir, since)  # noqa: E731
         else:
             part = len(kills)
             drawn = rng.uniform(part * total / case.kills, (part + 1) * total / case.kills)
-            row = max(int(drawn) // log_every * log_every, resumed_at + log_every)
-            phase, step, delay = "training", row, rng.uniform(0.0, row_interval_s)
+            row = int(drawn) // log_every * log_every
+            # A part the run already checkpointed past: a moment of the first logging interval after the resume.
+            phase, step, delay = "training", (row if row > resumed_at else None), rng.uniform(0.0, row_interval_s)
             logged: list[float] = []
 
             def ready() -> bool:
-                if not logged and _logged_since(run_dir, since, step):
+                if not logged and (_logged_since(run_dir, since, step) if step is not None
+                                   else _training_started(run_dir, since)):
                     logged.append(time.monotonic())
                 return bool(logged) and time.monotonic() >= logged[0] + delay
         if kill_when(cmd, ready, env):

@@ -9,7 +9,6 @@ importable by subprocess runs with ``PYTHONPATH=tests``.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -25,6 +24,7 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from benchmarks.error_cases import snapshot  # noqa: F401  (the tests compare trees before and after a command)
 from tb3nav.platform.algorithm import Algorithm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,18 +191,6 @@ def subprocess_env(**extra: str) -> dict[str, str]:
 @pytest.fixture
 def linear_cfg() -> dict[str, Any]:
     return {**LINEAR_STEERING_CFG, "presets": dict(LINEAR_STEERING_CFG["presets"])}
-
-
-def snapshot(root: Path) -> dict[str, tuple]:
-    """Every path under ``root`` with its size, mtime and content hash."""
-    if not root.exists():
-        return {}
-    out = {}
-    for path in sorted(root.rglob("*")):
-        info = path.stat()
-        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else "dir"
-        out[str(path.relative_to(root))] = (info.st_size, info.st_mtime_ns, digest)
-    return out
 
 
 @pytest.fixture

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from benchmarks.error_cases import immutable_flag_works
 from conftest import ROOT, compose_config, debug_overrides, one_line_error, snapshot, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
@@ -108,10 +109,9 @@ def test_the_real_command_line_exits_2_with_one_line_and_a_traceback_only_with_t
 
 
 def _immutable(path: Path) -> None:
-    if os.geteuid() != 0 or shutil.which("chattr") is None:
-        pytest.skip("needs root and chattr: a chmod does not stop root")
-    if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
-        pytest.skip("this file system has no immutable flag")
+    if not immutable_flag_works(path):
+        pytest.skip("needs root, chattr and a file system with the immutable flag: a chmod does not stop root")
+    subprocess.run(["chattr", "+i", str(path)], check=True)
 
 
 def test_a_read_only_runs_dir_or_an_immutable_run_dir_is_one_line(cli, run_copy, tmp_path):

@@ -19,7 +19,7 @@ import os
 import sys
 from typing import Any, Callable, TypeVar
 
-__all__ = ["UserError", "user_errors", "one_line", "EXIT_USER_ERROR"]
+__all__ = ["UserError", "user_errors", "check_overrides", "one_line", "EXIT_USER_ERROR"]
 
 #: Exit status of a command stopped by a user error (argparse's convention for a usage error).
 EXIT_USER_ERROR = 2
@@ -67,3 +67,54 @@ def user_errors(main: F) -> F:
             sys.exit(EXIT_USER_ERROR)
 
     return wrapper  # type: ignore[return-value]
+
+
+def check_overrides(config_name: str, config_module: str | None = "tb3nav.conf", argv: list[str] | None = None) -> None:
+    """Compose ``config_name`` with the command line's overrides before ``@hydra.main`` runs, so that an unknown
+    group option (``algo=ppo``) or field (``env.beamz=10``) is one line and exit status 2 like every other user
+    error, instead of Hydra's multi-line report. Command lines with flags (``-m``, ``--cfg``, ``--help``...) are
+    left to Hydra, which also reports anything this check does not recognise."""
+    from hydra import compose, initialize, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException, MissingConfigException
+
+    overrides = list(sys.argv[1:] if argv is None else argv)
+    if any(arg.startswith("-") for arg in overrides) or _debugging():
+        return
+    context = (initialize_config_module(config_module=config_module, version_base="1.3") if config_module
+               else initialize(config_path=None, version_base="1.3"))
+    try:
+        with context:
+            compose(config_name=config_name, overrides=overrides)
+    except MissingConfigException as error:
+        _exit_with(_missing_option(error) or one_line(error))
+    except HydraException as error:
+        _exit_with(_bad_field(error) or one_line(error))
+    finally:
+        GlobalHydra.instance().clear()
+
+
+def _missing_option(error: Any) -> str | None:
+    group, _, name = (error.missing_cfg_file or "").rpartition("/")
+    options = sorted(option for option in error.options or () if not option.endswith("_schema"))
+    if not group or not options:
+        return None
+    return f"{group}: unknown option {name!r}; known options are {', '.join(options)}"
+
+
+def _bad_field(error: BaseException) -> str | None:
+    """``<key>: <OmegaConf's reason>; ...`` for an override OmegaConf refused (an unknown field, a wrong type)."""
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
+
+    cause = error.__cause__
+    key = getattr(cause, "full_key", None)
+    if isinstance(cause, (ConfigAttributeError, ConfigKeyError)) and key:
+        return f"{key}: no such field; check its name (--cfg job prints every field), or add a new one with +{key}=..."
+    if isinstance(cause, ValidationError) and key:
+        return f"{key}: {str(cause.msg).splitlines()[0]}; give a value of the field's type (--cfg job prints every field)"
+    return None
+
+
+def _exit_with(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    sys.exit(EXIT_USER_ERROR)

@@ -22,7 +22,7 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from tb3nav.platform.cli import user_errors
+from tb3nav.platform.cli import check_overrides, user_errors
 from tb3nav.platform.config import as_schema, require, require_int
 from tb3nav.platform.evaluation import write_evaluation
 from tb3nav.platform.exported import FORMATS, evaluate_exported
@@ -90,6 +90,7 @@ def _evaluate_exported_file(cfg: DictConfig, env: dict[str, Any]) -> dict[str, A
 
 def main() -> None:
     """Console entry point (``tb3nav-evaluate``)."""
+    check_overrides("evaluate")
     _evaluate()
 
 

@@ -25,6 +25,8 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from tb3nav.platform.cli import check_overrides
+
 __all__ = ["ExportConfig", "export", "main"]
 
 FORMAT_CHOICES = {"onnx": ("onnx",), "torchscript": ("torchscript",), "both": ("onnx", "torchscript")}
@@ -119,6 +121,7 @@ def _export(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point (``tb3nav-export``)."""
+    check_overrides("export", config_module=None)
     _export()
 
 

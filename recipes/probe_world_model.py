@@ -24,7 +24,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
 from tb3nav.platform.checkpoint import CheckpointError
-from tb3nav.platform.cli import user_errors
+from tb3nav.platform.cli import check_overrides, user_errors
 from tb3nav.platform.config import as_schema, require, require_int
 from tb3nav.platform.files import atomic_write_text
 from tb3nav.platform.loop import restore_checkpoint
@@ -113,6 +113,7 @@ def _probe(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point (``tb3nav-probe``)."""
+    check_overrides("probe")
     _probe()
 
 

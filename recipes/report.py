@@ -19,6 +19,7 @@ import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
 from tb3nav.platform.study_report import write_report
@@ -80,6 +81,7 @@ def _report(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point (``tb3nav-report``)."""
+    check_overrides("report")
     _report()
 
 

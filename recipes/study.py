@@ -27,6 +27,7 @@ import yaml
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.report import RUN_FOLDER
 
 __all__ = ["StudyRunConfig", "finished_runs", "run_study", "sweep_command", "report_command"]
@@ -105,6 +106,7 @@ def _study(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point (``tb3nav-study``)."""
+    check_overrides("study_run")
     _study()
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
-from tb3nav.platform.cli import user_errors
+from tb3nav.platform.cli import check_overrides, user_errors
 from tb3nav.platform.config import register_configs
 from tb3nav.platform.curriculum import train_curriculum
 
@@ -32,6 +32,7 @@ def _train(cfg: DictConfig) -> None:
 def main() -> None:
     """Console entry point (``tb3nav-train``)."""
     register_configs()
+    check_overrides("config")
     _train()
 
 

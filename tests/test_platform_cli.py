@@ -65,12 +65,21 @@ def test_a_bad_value_on_a_finished_run_leaves_its_record_untouched(cli, run_copy
     assert snapshot(run_copy) == before
 
 
-@pytest.mark.parametrize("override", ["algo=ppo", "env.beamz=10"])
-def test_hydras_own_errors_stay_one_message_without_traceback(cli, tmp_path, override):
-    out = cli(*TRAIN, override, cwd=tmp_path)
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert ("ppo" if "ppo" in override else "beamz") in out.stderr
+@pytest.mark.parametrize("override, expected", [
+    ("algo=ppo", "algo: unknown option 'ppo'; known options are ddpg, dreamerv3, dreamerv3_small, sac, td3"),
+    ("env.beamz=10", "env.beamz: no such field; check its name (--cfg job prints every field), or add a new one "
+                     "with +env.beamz=..."),
+    ("env.beams=abc", "env.beams: Value 'abc' of type 'str' could not be converted to Integer; give a value of the "
+                      "field's type (--cfg job prints every field)"),
+])
+def test_an_unknown_option_or_field_is_one_line_before_hydra_runs(cli, tmp_path, override, expected):
+    one_line_error(cli(*TRAIN, override, cwd=tmp_path), expected)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_with_an_unknown_option_is_left_to_hydras_own_message(cli, tmp_path):
+    out = cli(*TRAIN, "-m", "algo=ppo", cwd=tmp_path)
+    assert out.returncode != 0 and "Traceback" not in out.stderr and "ppo" in out.stderr
 
 
 def test_checkpoint_errors_are_one_line_and_write_nothing(cli, run_copy):

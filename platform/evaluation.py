@@ -125,6 +125,7 @@ def evaluate_policy(
     frames: list[np.ndarray] | None = None,
     max_frames: int = 300,
     max_env_steps: int | None = None,
+    seed: int | None = None,
 ) -> EvaluationResult:
     """Run ``policy`` deterministically on ``env`` until exactly ``episodes`` episodes are counted.
 
@@ -136,7 +137,20 @@ def evaluate_policy(
         episodes: episodes to count, split over robots by :func:`robot_quotas`.
         frames: if given, ``env.render()`` frames are appended (up to ``max_frames``) for a GIF.
         max_env_steps: ``env.step`` calls after which a RuntimeError is raised (``None``: no limit).
+        seed: if given, torch's global generator, which a policy's own draws use (DreamerV3's latent samples), is
+            seeded with it for the evaluation and restored afterwards: the evaluation is then a function of the
+            env's seed and this one alone, wherever it runs (a training run's final evaluation, tb3nav-evaluate on
+            its policy), and the caller's random stream goes on as if it had not run.
     """
+    if seed is None:
+        return _count_episodes(env, policy, episodes, frames, max_frames, max_env_steps)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return _count_episodes(env, policy, episodes, frames, max_frames, max_env_steps)
+
+
+def _count_episodes(env: EnvBase, policy: TensorDictModuleBase, episodes: int, frames: list[np.ndarray] | None,
+                    max_frames: int, max_env_steps: int | None) -> EvaluationResult:
     num_robots = env.batch_size[0]
     quotas = robot_quotas(episodes, num_robots)
     counted = [0] * num_robots

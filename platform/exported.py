@@ -337,6 +337,6 @@ def evaluate_exported(path: str | Path, *, episodes: int = 100, num_robots: int 
     finish_env_stack(env, types.SimpleNamespace(env_transforms=lambda: [InitTracker()]))
     try:
         seed_everything(seed)
-        return evaluate_policy(env, _ExportedRobots(env, path), episodes)
+        return evaluate_policy(env, _ExportedRobots(env, path), episodes, seed=seed)
     finally:
         env.close()

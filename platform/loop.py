@@ -447,7 +447,8 @@ def _evaluate(run: Run, state: LoopState, logger: MetricLogger, *, final: bool) 
     frames: list[np.ndarray] | None = [] if cfg.train.eval_gif else None
     started = time.perf_counter()
     result: EvaluationResult = evaluate_policy(
-        eval_env, run.algo.eval_policy, cfg.train.eval_episodes, frames=frames, max_frames=cfg.train.eval_gif_frames
+        eval_env, run.algo.eval_policy, cfg.train.eval_episodes, frames=frames, max_frames=cfg.train.eval_gif_frames,
+        seed=cfg.seed + EVAL_SEED_OFFSET,
     )
     seconds = time.perf_counter() - started
     summary = result.summary()

@@ -173,7 +173,7 @@ def evaluate_checkpoint(
     path, cfg, env, algo, seed = restored.path, restored.cfg, restored.env, restored.algo, restored.seed
     frames: list[np.ndarray] | None = [] if gif else None
     try:
-        result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames)
+        result = evaluate_policy(env, algo.eval_policy, episodes, frames=frames, max_frames=gif_frames, seed=seed)
     finally:
         env.close()
     extra = {"checkpoint": str(path), "env_steps": restored.env_steps, "seed": seed,

@@ -44,6 +44,7 @@ algo:
   loss_function: l2
   prefill_steps: 1000
   updates_per_env_step: 1.0
+  compile_loss: false
   actor_lr: 0.001
   critic_lr: 0.001
   tau: 0.005
@@ -78,7 +79,11 @@ train:
   algo_preset: null
   device: cpu
   threads: 1
+  init_from: null
+  init_optimizers: false
+  init_normalizers: false
+  curriculum: null
 seed: 0
 runs_root: runs
 run_name: td3/stage1-beams10-seed0
-run_dir: runs/cells/td3-stage1-beams10-seed0
+run_dir: runs/cells2/td3-stage1-beams10-seed0

@@ -256,10 +256,10 @@ def chaos(case: Case, work: Path, seed: int, overrides: list[str]) -> dict[str, 
 
     A kill hits the start-up (a random moment within the reference's start-up: imports, building, loading the
     checkpoint) with probability :data:`STARTUP_KILL_SHARE`, else the training loop: kill ``i`` of ``K`` waits for a
-    metric row at or past a step drawn from the ``i``-th of ``K`` equal parts of the budget (for a part before the
-    resume point: for the loop to start), then a random delay of up to one logging interval of the reference, so
-    that the kills spread over the whole run and land anywhere in it: collection, updates, evaluations, checkpoint
-    writes."""
+    metric row at or past a step drawn from the ``i``-th of ``K`` equal parts of the budget but its last logging
+    interval (for a part before the resume point: for the loop to start), then a random delay of up to one logging
+    interval of the reference, so that the kills spread over the whole run and land anywhere in it: collection,
+    updates, evaluations, checkpoint writes."""
     rng = random.Random(f"{seed}-{case.name}")
     env = _environment()
     total, log_every = _budget(overrides, "train.total_env_steps"), _budget(overrides, "logger.log_every")
@@ -278,8 +278,10 @@ def chaos(case: Case, work: Path, seed: int, overrides: list[str]) -> dict[str, 
             phase, step, delay = "startup", None, rng.uniform(0.0, startup_s)
             ready = lambda: time.monotonic() >= started + delay or _training_started(run_dir, since)  # noqa: E731
         else:
-            part = len(kills)
-            drawn = rng.uniform(part * total / case.kills, (part + 1) * total / case.kills)
+            # The parts cover the budget but its last logging interval: a kill after the last row would come too
+            # late (the run ends within one interval of its last row).
+            part, span = len(kills), total - log_every
+            drawn = rng.uniform(part * span / case.kills, (part + 1) * span / case.kills)
             row = int(drawn) // log_every * log_every
             # A part the run already checkpointed past: a moment of the first logging interval after the resume.
             phase, step, delay = "training", (row if row > resumed_at else None), rng.uniform(0.0, row_interval_s)

@@ -110,7 +110,7 @@ logger:
   log_every: 1000
   progress_bar: false
 train:
-  total_env_steps: 20000
+  total_env_steps: 12000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100
@@ -124,7 +124,11 @@ train:
   algo_preset: null
   device: cpu
   threads: 1
+  init_from: null
+  init_optimizers: false
+  init_normalizers: false
+  curriculum: null
 seed: 0
 runs_root: runs
 run_name: dreamerv3_small/stage1-beams360-seed0
-run_dir: runs/cells/dreamerv3_small-stage1-beams360-seed0
+run_dir: runs/cells2/dreamerv3_small-stage1-beams360-seed0

@@ -78,6 +78,7 @@ from tb3nav.platform.evaluation import OUTCOMES, EvaluationResult, evaluate_poli
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
 from tb3nav.platform.metrics import MetricLogger, start_wandb
 from tb3nav.platform.rundir import RunDirectory
+from tb3nav.platform.provenance import continued_code_state
 from tb3nav.platform.warm_start import warm_start
 
 __all__ = [
@@ -267,6 +268,7 @@ class LoopState:
     window: WindowStats = field(default_factory=WindowStats)
     last_eval: dict[str, Any] = field(default_factory=dict)
     init_from: dict[str, Any] = field(default_factory=dict)  # the warm start's source (warm_start's provenance)
+    code: dict[str, Any] = field(default_factory=dict)  # {"commit", "dirty"} of the code since the run started
 
     def updates_due(self, ratio: float) -> int:
         if self.env_steps < self.learn_start_env_steps:
@@ -465,7 +467,7 @@ def _evaluate(run: Run, state: LoopState, logger: MetricLogger, *, final: bool) 
         state.best_success_rate = summary["success_rate"]
         _save_checkpoint(run, state, "best.pt")
     if final:
-        result.write(run.run_dir / "eval", extra={**extra, "command": _invocation()})
+        result.write(run.run_dir / "eval", extra={**extra, **_code_fields(state), "command": _invocation()})
     _log_evaluation(run, state, summary, final, stem)
     return summary
 
@@ -479,6 +481,11 @@ def _eval_media(logger: MetricLogger, frames: list[np.ndarray] | None, stem: Pat
     import wandb
 
     return {"eval/video": wandb.Video(str(gif), format="gif")}
+
+
+def _code_fields(state: LoopState) -> dict[str, Any]:
+    """The run's code provenance as ``eval.json`` records it (what ``export_run`` and the report read)."""
+    return {"code_commit": state.code.get("commit"), "code_dirty": state.code.get("dirty")}
 
 
 def _log_evaluation(run: Run, state: LoopState, summary: Mapping[str, Any], final: bool, stem: Path) -> None:
@@ -500,7 +507,7 @@ def _finish_resumed_run(run: Run, state: LoopState, logger: MetricLogger) -> Non
     periodic = run.run_dir / "eval" / f"step{state.env_steps:09d}"
     if state.last_eval_step == state.env_steps and periodic.with_suffix(".json").exists():
         record = json.loads(periodic.with_suffix(".json").read_text())
-        record["command"] = _invocation()
+        record.update(_code_fields(state), command=_invocation())
         atomic_write_text(run.run_dir / "eval.json", json.dumps(record, indent=1))
         atomic_write_text(run.run_dir / "eval.csv", periodic.with_suffix(".csv").read_text())
     else:
@@ -612,6 +619,7 @@ def _run_loop(run: Run, state: LoopState | None, init_from: Mapping[str, Any]) -
     if state is None:
         state = LoopState(learn_start_env_steps=int(run.algo.prefill_steps), init_from=dict(init_from))
         run.carried = run.env.reset()
+    state.code = continued_code_state(state.code)
     total = int(run.cfg.train.total_env_steps)
     with _RunRecord(run, state, resumed) as logger:
         progress = _progress_bar(run.cfg, total, state.env_steps)

@@ -8,7 +8,7 @@ import subprocess
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["CODE_PATHS", "SOURCE_REPO", "code_state", "git"]
+__all__ = ["CODE_PATHS", "SOURCE_REPO", "code_state", "continued_code_state", "git"]
 
 #: The folders whose code decides a result: the env, the algorithms and the loop.
 CODE_PATHS = ("envs", "modules", "platform")
@@ -33,3 +33,18 @@ def code_state(repo: str | os.PathLike = SOURCE_REPO, paths: Sequence[str] = COD
         return {"commit": None, "dirty": None}
     status = git(repo, "status", "--porcelain", "--", *paths)
     return {"commit": head.stdout.strip(), "dirty": bool(status.stdout.strip()) if status.returncode == 0 else None}
+
+
+def continued_code_state(recorded: dict | None, repo: str | os.PathLike = SOURCE_REPO,
+                         paths: Sequence[str] = CODE_PATHS) -> dict:
+    """The code state of a run that started under ``recorded`` (empty: it starts now) and goes on in ``repo`` now:
+    ``recorded`` itself while ``repo``'s code under ``paths`` is still that commit's, else ``recorded`` marked
+    dirty (a run resumed on other code is not what its commit reproduces)."""
+    now = code_state(repo, paths)
+    if not recorded:
+        return now
+    if not recorded.get("commit") or recorded.get("dirty"):
+        return dict(recorded)
+    same = (now["commit"] is not None and not now["dirty"]
+            and git(repo, "diff", "--quiet", recorded["commit"], "HEAD", "--", *paths).returncode == 0)
+    return dict(recorded) if same else {**recorded, "dirty": True}

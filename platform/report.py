@@ -107,7 +107,7 @@ def stale_reason(commit: str | None, dirty: bool | None, repo: str | os.PathLike
     if not commit:
         return "no code commit recorded"
     if dirty:
-        return f"exported from uncommitted changes in {', '.join(CODE_PATHS)} (at {commit[:7]})"
+        return f"made by uncommitted or mid-run changed code in {', '.join(CODE_PATHS)} (at {commit[:7]})"
     diff = git(repo, "diff", "--quiet", commit, "HEAD", "--", *CODE_PATHS)
     if diff.returncode == 0:
         return None

@@ -11,7 +11,7 @@ import yaml
 
 from conftest import LINEAR_STEERING_CFG, compose_config, debug_overrides
 from tb3nav.platform.loop import train
-from tb3nav.platform.provenance import code_state
+from tb3nav.platform.provenance import code_state, continued_code_state
 from tb3nav.platform.report import (
     Cell,
     StudyConfig,
@@ -75,6 +75,12 @@ def code_repo(tmp_path) -> Path:
 def test_export_run_writes_the_results_folder_with_its_code_commit(tmp_path, code_repo):
     run_dir = tmp_path / "run"
     train(compose_config(debug_overrides(run_dir, "seed=5", "train.eval_every=128"), algo=LINEAR_STEERING_CFG))
+    recorded = json.loads((run_dir / "eval.json").read_text())
+    assert recorded["code_commit"] == code_state()["commit"]  # the checkout the run ran in, from its start
+    # A run that recorded no code (made before the loop recorded it) gets the exporting checkout's.
+    for key in ("code_commit", "code_dirty"):
+        recorded.pop(key)
+    (run_dir / "eval.json").write_text(json.dumps(recorded))
     out = export_run(run_dir, tmp_path / "results", repo=code_repo)
     assert out == tmp_path / "results" / "linear_steering" / "stage1-beams10-seed5"
     for name in ("metrics.jsonl", "eval.json", "eval.csv", "config.yaml", "curve.png"):
@@ -97,6 +103,21 @@ def test_code_state_sees_uncommitted_code_but_not_results(code_repo):
     assert code_state(code_repo)["dirty"] is True
     assert code_state(code_repo, paths=("docs",))["dirty"] is False  # the folders are the caller's
     assert code_state(code_repo.parent) == {"commit": None, "dirty": None}  # not a repository
+
+
+def test_a_run_resumed_on_other_code_is_marked_dirty(code_repo):
+    started = continued_code_state({}, code_repo)
+    assert started == {"commit": git(code_repo, "rev-parse", "HEAD"), "dirty": False}
+    assert continued_code_state(started, code_repo) == started
+    (code_repo / "docs" / "notes.md").write_text("v2\n")
+    git(code_repo, "commit", "-qam", "docs only")
+    assert continued_code_state(started, code_repo) == started  # docs decide no number
+    (code_repo / "modules" / "net.py").write_text("v2\n")
+    assert continued_code_state(started, code_repo) == {**started, "dirty": True}  # uncommitted
+    git(code_repo, "commit", "-qam", "module change")
+    marked = continued_code_state(started, code_repo)
+    assert marked == {**started, "dirty": True}
+    assert continued_code_state(marked, code_repo) == marked  # once dirty, always dirty
 
 
 def test_stale_when_code_changed_since_the_commit(code_repo):

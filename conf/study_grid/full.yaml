@@ -2,8 +2,14 @@
 # The whole study from scratch (`make study`, issue 18): 360 beams, DreamerV3 (the dreamerv3_small preset) on all
 # six stages with 3 seeds, SAC / TD3 / DDPG with 1 seed; 10 beams, all four algorithms with 1 seed. Each job is a
 # chain (train.curriculum): stages 1, 2 and 3 alone, stages 4 -> 5 -> 6 one after another, 5 and 6 starting from the
-# previous link's final checkpoint. Budget: 100k env steps per run (every algorithm), the issue's ceiling.
+# previous link's final checkpoint (each link has the whole budget). Chains first, so the two workers end together.
 # Two jobs side by side (joblib), one torch thread each: the two cores of the reference machine.
+#
+# Budgets per run, sized to what two CPU cores give (results/bench_learner.json), far below the study's (model-free
+# 97k-1.48M env steps, DreamerV3 161k-535k):
+#   SAC, TD3, DDPG  20,000 env steps  (~5-15 min a run: 30-65 env steps/s)
+#   DreamerV3       30,000 env steps  (~1.5 h a run: one update every 8 env steps)
+# The grids run in this order: the model-free rows, DreamerV3's seed 0, then its seeds 1 and 2 at 360 beams.
 runs_root: runs/study
 results_root: results
 jobs:
@@ -11,20 +17,22 @@ jobs:
   - hydra.launcher.n_jobs=2
   - train.threads=1
   - logger.progress_bar=false
-  - train.total_env_steps=100000
 grids:
-  dreamerv3_beams360:
+  model_free:
+    - train.curriculum=[4,5,6],[1],[2],[3]
+    - algo=sac,td3,ddpg
+    - env.beams=10,360
+    - seed=0
+    - train.total_env_steps=20000
+  dreamerv3_seed0:
+    - train.curriculum=[4,5,6],[1],[2],[3]
+    - algo=dreamerv3_small
+    - env.beams=360,10
+    - seed=0
+    - train.total_env_steps=30000
+  dreamerv3_beams360_seeds12:
+    - train.curriculum=[4,5,6],[1],[2],[3]
     - algo=dreamerv3_small
     - env.beams=360
-    - seed=0,1,2
-    - train.curriculum=[1],[2],[3],[4,5,6]
-  model_free_beams360:
-    - algo=sac,td3,ddpg
-    - env.beams=360
-    - seed=0
-    - train.curriculum=[1],[2],[3],[4,5,6]
-  all_beams10:
-    - algo=dreamerv3_small,sac,td3,ddpg
-    - env.beams=10
-    - seed=0
-    - train.curriculum=[1],[2],[3],[4,5,6]
+    - seed=1,2
+    - train.total_env_steps=30000

@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass, field
-from typing import Optional
+from pathlib import Path
+from typing import Optional, Sequence
 
 import hydra
 from hydra.core.config_store import ConfigStore
@@ -22,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
+from tb3nav.platform.study_pages import rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import stale_note, study_rule_table
 
@@ -61,10 +63,74 @@ ConfigStore.instance().store(name="report_schema", node=ReportConfig)
 ConfigStore.instance().store(group="study", name="study_schema", node=StudyConfig)
 
 
+#: The README region of :func:`comparison_paragraphs` (after the results region).
+COMPARISON_START, COMPARISON_END = "<!-- comparison:start -->", "<!-- comparison:end -->"
+#: Points of success rate from which a stage is named as above or below the study's figure.
+NAMED_DIFFERENCE = 0.10
+
+
+def _ours(cell: Cell) -> float | None:
+    """Our figure that compares with the study's: the best evaluation where the study took the best (DreamerV3)."""
+    return cell.best_success_mean if cell.study_rule == "best" else cell.success_mean
+
+
+def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
+    """One row against the study: the means over the stages that have runs, and the stages that differ most."""
+    covered = [c for c in row if c.seeds and _ours(c) is not None and c.study_success is not None]
+    if not covered:
+        return f"{algo}: no runs yet."
+    ours = sum(_ours(c) for c in covered) / len(covered)
+    study = sum(c.study_success for c in covered) / len(covered)
+    low, high = min(c.seeds for c in covered), max(c.seeds for c in covered)
+    rule = "best" if covered[0].study_rule == "best" else "final"
+    text = (f"{algo} ({rule} evaluation, {low if low == high else f'{low}-{high}'} seed{'s' if high > 1 else ''}): "
+            f"{100 * ours:.0f} % against the study's {100 * study:.0f} % over {len(covered)} of {len(row)} stages")
+    differ = {"above": [c for c in covered if _ours(c) - c.study_success >= NAMED_DIFFERENCE],
+              "below": [c for c in covered if c.study_success - _ours(c) >= NAMED_DIFFERENCE]}
+    named = [f"{side} it on " + ", ".join(f"S{c.stage} ({100 * _ours(c):.0f} vs {100 * c.study_success:.0f})"
+                                         for c in cells)
+             for side, cells in differ.items() if cells]
+    within = len(covered) - sum(len(cells) for cells in differ.values())
+    if within:
+        named.append(f"within {100 * NAMED_DIFFERENCE:.0f} points on {within}")
+    intervals = [(c, *_interval(c)) for c in covered if _interval(c)[0] is not None]
+    if intervals:
+        inside = sum(lo <= c.study_success <= hi for c, lo, hi in intervals)
+        named.append(f"the study's figure inside our 95 % interval on {inside} of {len(intervals)}")
+    return text + "; " + "; ".join(named) + "."
+
+
+def _interval(cell: Cell) -> tuple[float | None, float | None]:
+    return (cell.best_ci_low, cell.best_ci_high) if cell.study_rule == "best" else (cell.ci_low, cell.ci_high)
+
+
+def comparison_paragraphs(cells: Sequence[Cell]) -> str:
+    """One paragraph per beam count comparing each algorithm's row with the study's (generated from the cells)."""
+    paragraphs = []
+    for beams in sorted({c.beams for c in cells}):
+        rows: dict[str, list[Cell]] = {}
+        for cell in cells:
+            if cell.beams == beams:
+                rows.setdefault(cell.algo, []).append(cell)
+        sentences = " ".join(_row_sentence(algo, row) for algo, row in rows.items())
+        paragraphs.append(f"**{beams} beams, against the study.** {sentences}")
+    return "\n\n".join(paragraphs)
+
+
+def _write_comparison(readme: Path, cells: Sequence[Cell]) -> None:
+    text = readme.read_text()
+    if COMPARISON_START in text and COMPARISON_END in text.partition(COMPARISON_START)[2]:
+        readme.write_text(rewrite_region(text, comparison_paragraphs(cells), COMPARISON_START, COMPARISON_END))
+
+
 def report(cfg: DictConfig) -> list[Cell]:
-    """Export ``cfg.runs``, then write every table, figure and page; returns the cells."""
+    """Export ``cfg.runs``, then write every table, figure and page (and, where the README has the comparison
+    region, its paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
-    return write_report(**vars(options))
+    cells = write_report(**vars(options))
+    if options.readme:
+        _write_comparison(Path(options.readme), cells)
+    return cells
 
 
 @hydra.main(version_base="1.3", config_path="pkg://tb3nav.conf", config_name="report")
@@ -75,6 +141,7 @@ def _report(cfg: DictConfig) -> None:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     print(study_rule_table(cells))
+    print(comparison_paragraphs(cells))
     print(stale_note(cells))
     print(f"wrote {cfg.out_dir}/table.json ({len(cells)} cells)")
 

@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_module
 from test_platform_report import write_run
 from tb3nav.platform.benchmark_page import BenchmarkTable, records_markdown
 from tb3nav.platform.study_pages import README_END, README_START, rewrite_region
-from tb3nav.recipes.report import report
+from tb3nav.recipes.report import COMPARISON_END, COMPARISON_START, comparison_paragraphs, report
 
 README = f"# title\n\nintro\n\n{README_START}\nold table\n{README_END}\n\n## after\n"
 
@@ -54,6 +54,24 @@ def test_report_writes_every_output_from_a_results_tree(tmp_path):
     assert "old table" not in readme and "| DreamerV3 (best evaluation) |" in readme
     report(cfg)
     assert (tmp_path / "README.md").read_text() == readme  # the same tree gives the same README
+
+
+def test_the_comparison_paragraphs_name_each_row_against_the_study(tmp_path):
+    (tmp_path / "README.md").write_text(README + f"\n{COMPARISON_START}\nold text\n{COMPARISON_END}\n")
+    for seed in range(3):
+        write_run(tmp_path / "results", "dreamerv3_small", 1, 360, seed, [(5000, 0.5), (10000, 1.0)])
+    write_run(tmp_path / "results", "td3", 4, 10, 0, [(5000, 0.2), (10000, 0.4)])  # the study: 94 %
+    cells = report(report_config(tmp_path))
+    text = comparison_paragraphs(cells)
+    ten, three_sixty = text.split("\n\n")
+    assert ten.startswith("**10 beams, against the study.**") and three_sixty.startswith("**360 beams")
+    assert "TD3 (final evaluation, 1 seed): 40 % against the study's 94 % over 1 of 6 stages; below it on S4 " \
+           "(40 vs 94)." in ten
+    assert "DDPG: no runs yet." in ten and "SAC: no runs yet." in three_sixty
+    assert "DreamerV3 (best evaluation, 3 seeds): 100 % against the study's 100 % over 1 of 6 stages; within 10 " \
+           "points on 1; the study's figure inside our 95 % interval on 1 of 1." in three_sixty
+    readme = (tmp_path / "README.md").read_text()
+    assert "old text" not in readme and text in readme
 
 
 def test_report_refuses_a_readme_without_markers_and_writes_nothing(tmp_path):

@@ -25,7 +25,7 @@ from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
 from tb3nav.platform.study_pages import rewrite_region
 from tb3nav.platform.study_report import write_report
-from tb3nav.platform.study_tables import stale_note, study_rule_table
+from tb3nav.platform.study_tables import STALE_MARK, stale_note, study_rule_table
 
 
 @dataclass
@@ -97,6 +97,9 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     if intervals:
         inside = sum(lo <= c.study_success <= hi for c, lo, hi in intervals)
         named.append(f"the study's figure inside our 95 % interval on {inside} of {len(intervals)}")
+    stale = [f"S{c.stage}" for c in covered if c.stale]
+    if stale:
+        named.append(f"stale ({STALE_MARK}): {', '.join(stale)}")
     return text + "; " + "; ".join(named) + "."
 
 

@@ -66,10 +66,10 @@ def test_the_comparison_paragraphs_name_each_row_against_the_study(tmp_path):
     ten, three_sixty = text.split("\n\n")
     assert ten.startswith("**10 beams, against the study.**") and three_sixty.startswith("**360 beams")
     assert "TD3 (final evaluation, 1 seed): 40 % against the study's 94 % over 1 of 6 stages; below it on S4 " \
-           "(40 vs 94)." in ten
+           "(40 vs 94); stale (†): S4." in ten
     assert "DDPG: no runs yet." in ten and "SAC: no runs yet." in three_sixty
     assert "DreamerV3 (best evaluation, 3 seeds): 100 % against the study's 100 % over 1 of 6 stages; within 10 " \
-           "points on 1; the study's figure inside our 95 % interval on 1 of 1." in three_sixty
+           "points on 1; the study's figure inside our 95 % interval on 1 of 1; stale (†): S1." in three_sixty
     readme = (tmp_path / "README.md").read_text()
     assert "old text" not in readme and text in readme
 

@@ -11,6 +11,7 @@ written) or a run that is not a finished one prints one line ``error: ...`` and 
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +68,28 @@ ConfigStore.instance().store(group="study", name="study_schema", node=StudyConfi
 COMPARISON_START, COMPARISON_END = "<!-- comparison:start -->", "<!-- comparison:end -->"
 #: Points of success rate from which a stage is named as above or below the study's figure.
 NAMED_DIFFERENCE = 0.10
+#: A run is still rising at its budget when its final evaluation is its best, under 100 %, and this much above the
+#: one before.
+RISING = 0.05
+
+
+def _evaluations(folder: str) -> list[float]:
+    """The success rates of a results folder's evaluations, in order (its ``metrics.jsonl`` rows)."""
+    path = Path(folder) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
+    return [row["eval/success_rate"] for row in rows if "eval/success_rate" in row]
+
+
+def still_rising(cell: Cell) -> bool:
+    """Whether any seed of ``cell`` ends on its best evaluation, under 100 % and :data:`RISING` above the one
+    before."""
+    for folder in cell.folders:
+        rates = _evaluations(folder)
+        if len(rates) >= 2 and max(rates[:-1]) <= rates[-1] < 1.0 and rates[-1] - rates[-2] >= RISING:
+            return True
+    return False
 
 
 def _ours(cell: Cell) -> float | None:
@@ -97,6 +120,9 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     if intervals:
         inside = sum(lo <= c.study_success <= hi for c, lo, hi in intervals)
         named.append(f"the study's figure inside our 95 % interval on {inside} of {len(intervals)}")
+    rising = [f"S{c.stage}" for c in covered if still_rising(c)]
+    if rising:
+        named.append(f"still rising at the budget on {', '.join(rising)}")
     stale = [f"S{c.stage}" for c in covered if c.stale]
     if stale:
         named.append(f"stale ({STALE_MARK}): {', '.join(stale)}")

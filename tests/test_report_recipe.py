@@ -61,12 +61,13 @@ def test_the_comparison_paragraphs_name_each_row_against_the_study(tmp_path):
     for seed in range(3):
         write_run(tmp_path / "results", "dreamerv3_small", 1, 360, seed, [(5000, 0.5), (10000, 1.0)])
     write_run(tmp_path / "results", "td3", 4, 10, 0, [(5000, 0.2), (10000, 0.4)])  # the study: 94 %
+    write_run(tmp_path / "results", "td3", 5, 10, 0, [(5000, 0.9), (10000, 0.88)])  # the study: 93 %
     cells = report(report_config(tmp_path))
     text = comparison_paragraphs(cells)
     ten, three_sixty = text.split("\n\n")
     assert ten.startswith("**10 beams, against the study.**") and three_sixty.startswith("**360 beams")
-    assert "TD3 (final evaluation, 1 seed): 40 % against the study's 94 % over 1 of 6 stages; below it on S4 " \
-           "(40 vs 94); stale (†): S4." in ten
+    assert "TD3 (final evaluation, 1 seed): 64 % against the study's 94 % over 2 of 6 stages; below it on S4 " \
+           "(40 vs 94); within 10 points on 1; still rising at the budget on S4; stale (†): S4, S5." in ten
     assert "DDPG: no runs yet." in ten and "SAC: no runs yet." in three_sixty
     assert "DreamerV3 (best evaluation, 3 seeds): 100 % against the study's 100 % over 1 of 6 stages; within 10 " \
            "points on 1; the study's figure inside our 95 % interval on 1 of 1; stale (†): S1." in three_sixty

@@ -80,6 +80,6 @@ train:
   init_normalizers: false
   curriculum: null
 seed: 0
-runs_root: runs
+runs_root: runs/study
 run_name: sac/stage1-beams10-seed0
-run_dir: runs/cells2/sac-stage1-beams10-seed0
+run_dir: runs/study/sac/stage1-beams10-seed0

@@ -84,6 +84,6 @@ train:
   init_normalizers: false
   curriculum: null
 seed: 0
-runs_root: runs
+runs_root: runs/study
 run_name: td3/stage1-beams10-seed0
-run_dir: runs/cells2/td3-stage1-beams10-seed0
+run_dir: runs/study/td3/stage1-beams10-seed0

@@ -84,6 +84,6 @@ train:
   init_normalizers: false
   curriculum: null
 seed: 0
-runs_root: runs
+runs_root: runs/study
 run_name: ddpg/stage1-beams10-seed0
-run_dir: runs/cells2/ddpg-stage1-beams10-seed0
+run_dir: runs/study/ddpg/stage1-beams10-seed0

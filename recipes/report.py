@@ -26,7 +26,7 @@ from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
 from tb3nav.platform.study_pages import rewrite_region
 from tb3nav.platform.study_report import write_report
-from tb3nav.platform.study_tables import STALE_MARK, stale_note, study_rule_table
+from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
 
 
 @dataclass
@@ -116,7 +116,7 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     within = len(covered) - sum(len(cells) for cells in differ.values())
     if within:
         named.append(f"within {100 * NAMED_DIFFERENCE:.0f} points on {within}")
-    intervals = [(c, *_interval(c)) for c in covered if _interval(c)[0] is not None]
+    intervals = [(c, lo, hi) for c in covered for lo, hi in [_interval(c)] if lo is not None]
     if intervals:
         inside = sum(lo <= c.study_success <= hi for c, lo, hi in intervals)
         named.append(f"the study's figure inside our 95 % interval on {inside} of {len(intervals)}")
@@ -137,10 +137,7 @@ def comparison_paragraphs(cells: Sequence[Cell]) -> str:
     """One paragraph per beam count comparing each algorithm's row with the study's (generated from the cells)."""
     paragraphs = []
     for beams in sorted({c.beams for c in cells}):
-        rows: dict[str, list[Cell]] = {}
-        for cell in cells:
-            if cell.beams == beams:
-                rows.setdefault(cell.algo, []).append(cell)
+        _, rows = _rows(cells, beams)
         sentences = " ".join(_row_sentence(algo, row) for algo, row in rows.items())
         paragraphs.append(f"**{beams} beams, against the study.** {sentences}")
     return "\n\n".join(paragraphs)

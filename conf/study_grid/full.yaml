@@ -7,8 +7,9 @@
 #
 # Budgets per run, sized to what two CPU cores give (results/bench_learner.json), far below the study's (model-free
 # 97k-1.48M env steps, DreamerV3 161k-535k):
-#   SAC, TD3, DDPG  20,000 env steps  (6-20 min a run, two at a time: results/*/*/eval.json wall_clock_s)
-#   DreamerV3       30,000 env steps  (~1.5 h a run: one update every 8 env steps)
+#   SAC, TD3, DDPG  20,000 env steps
+#   DreamerV3       30,000 env steps  (one update every 8 env steps)
+# The measured wall clock per run: docs/training.md, "The study".
 # The grids run in this order: the model-free rows, DreamerV3's seed 0, then its seeds 1 and 2 at 360 beams.
 runs_root: runs/study
 results_root: results

@@ -110,7 +110,7 @@ logger:
   log_every: 1000
   progress_bar: false
 train:
-  total_env_steps: 12000
+  total_env_steps: 30000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100
@@ -129,6 +129,6 @@ train:
   init_normalizers: false
   curriculum: null
 seed: 0
-runs_root: runs
+runs_root: runs/study
 run_name: dreamerv3_small/stage1-beams360-seed0
-run_dir: runs/cells2/dreamerv3_small-stage1-beams360-seed0
+run_dir: runs/study/dreamerv3_small/stage1-beams360-seed0

@@ -23,10 +23,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.benchmark_page import BenchmarkTable
+from tb3nav.platform.checkpoint import CheckpointError
+from tb3nav.platform.policy import POLICY_NAME
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
 from tb3nav.platform.study_pages import rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
+from tb3nav.recipes.probe_actions import probe_actions
 
 
 @dataclass
@@ -71,6 +74,11 @@ NAMED_DIFFERENCE = 0.10
 #: A run is still rising at its budget when its final evaluation is its best, under 100 %, and this much above the
 #: one before.
 RISING = 0.05
+#: A results folder's action probe (``tb3nav-probe-actions`` on its policy), made by the report where missing.
+ACTION_PROBE = "actions_policy.json"
+#: A policy is saturated when at least this share of its probed steps has every action on a bound (a constant or
+#: bang-bang actor); SAC's and DreamerV3's stochastic policies and the 10-beam model-free ones stay far below it.
+SATURATED = 0.5
 
 
 def _evaluations(folder: str) -> list[float]:
@@ -88,6 +96,27 @@ def still_rising(cell: Cell) -> bool:
     for folder in cell.folders:
         rates = _evaluations(folder)
         if len(rates) >= 2 and max(rates[:-1]) <= rates[-1] < 1.0 and rates[-1] - rates[-2] >= RISING:
+            return True
+    return False
+
+
+def probe_missing_actions(cells: Sequence[Cell]) -> None:
+    """Write the action probe of every results folder that has a policy and no probe yet. A stale policy today's
+    code cannot rebuild is named on stderr and left unprobed."""
+    for folder in sorted({Path(f) for c in cells for f in c.folders}):
+        if (folder / POLICY_NAME).is_file() and not (folder / ACTION_PROBE).is_file():
+            try:
+                probe_actions(folder / POLICY_NAME, out=folder / ACTION_PROBE)
+            except CheckpointError as error:
+                print(f"action probe skipped: {error}", file=sys.stderr)
+
+
+def saturated(cell: Cell) -> bool:
+    """Whether the action probe of any seed of ``cell`` found every action on a bound at :data:`SATURATED` of the
+    steps or more."""
+    for folder in cell.folders:
+        path = Path(folder) / ACTION_PROBE
+        if path.is_file() and json.loads(path.read_text())["share_all_on_bounds"] >= SATURATED:
             return True
     return False
 
@@ -123,6 +152,9 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     rising = [f"S{c.stage}" for c in covered if still_rising(c)]
     if rising:
         named.append(f"still rising at the budget on {', '.join(rising)}")
+    on_bounds = [f"S{c.stage}" for c in covered if saturated(c)]
+    if on_bounds:
+        named.append(f"actions saturated on the action bounds ({ACTION_PROBE}) on {', '.join(on_bounds)}")
     stale = [f"S{c.stage}" for c in covered if c.stale]
     if stale:
         named.append(f"stale ({STALE_MARK}): {', '.join(stale)}")
@@ -150,10 +182,11 @@ def _write_comparison(readme: Path, cells: Sequence[Cell]) -> None:
 
 
 def report(cfg: DictConfig) -> list[Cell]:
-    """Export ``cfg.runs``, then write every table, figure and page (and, where the README has the comparison
-    region, its paragraphs); returns the cells."""
+    """Export ``cfg.runs``, then write every table, figure and page, the action probes that are missing (and,
+    where the README has the comparison region, its paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
     cells = write_report(**vars(options))
+    probe_missing_actions(cells)
     if options.readme:
         _write_comparison(Path(options.readme), cells)
     return cells

@@ -102,7 +102,8 @@ def test_checkpoint_errors_are_one_line_and_write_nothing(cli, run_copy):
     last.write_bytes(last.read_bytes()[:5000])
     truncated = snapshot(run_copy)
     for args in (TRAIN + [f"run_dir={run_copy}"], ["evaluate", f"checkpoint={last}"], ["probe_world_model",
-                                                                                        f"checkpoint={last}"]):
+                                                                                        f"checkpoint={last}"],
+                 ["probe_actions", f"policy={last}"]):
         out = cli(*args, cwd=cwd)
         assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr[-3000:]
         assert out.stderr.startswith(f"error: checkpoint {last}: truncated or corrupt (")

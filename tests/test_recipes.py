@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from conftest import LINEAR_STEERING_CFG, ROOT, subprocess_env
@@ -160,3 +161,33 @@ def test_probe_cli_reports_what_the_world_model_keeps(tmp_path_factory, tmp_path
     bad = subprocess.run([PY, "-m", "tb3nav.recipes.probe_world_model", f"checkpoint={sac_dir / 'last.pt'}"],
                          cwd=ROOT, env=subprocess_env(), capture_output=True, text=True, timeout=90)
     assert bad.returncode != 0 and "has no world model to probe" in bad.stderr
+
+
+def test_action_statistics_tell_a_constant_actor_on_the_bounds_from_a_spread_one():
+    from tb3nav.recipes.probe_actions import action_statistics
+
+    low, high = torch.tensor([0.0, -1.0]), torch.tensor([1.0, 1.0])
+    spinning = torch.tensor([0.0, 1.0]).expand(5, 4, 2)  # v on its lower bound, w on its upper: turning on the spot
+    stats = action_statistics(spinning, low, high, tolerance=1e-3)
+    assert stats["samples"] == 20 and stats["share_all_on_bounds"] == 1.0
+    assert [d["std"] for d in stats["dims"]] == [0.0, 0.0]
+    assert (stats["dims"][0]["share_at_low"], stats["dims"][1]["share_at_high"]) == (1.0, 1.0)
+    spread = low + (high - low) * torch.rand(200, 2, generator=torch.Generator().manual_seed(0)) * 0.9 + 0.05
+    stats = action_statistics(spread, low, high, tolerance=1e-3)
+    assert stats["share_all_on_bounds"] == 0.0 and min(d["std"] for d in stats["dims"]) > 0.1
+
+
+def test_probe_actions_cli_reports_the_policy_actions_and_refuses_bad_input(tmp_path_factory, tmp_path):
+    run_dir = _debug_run("td3", tmp_path_factory)
+    out = _run([PY, "-m", "tb3nav.recipes.probe_actions", f"policy={run_dir}", "steps=6", "num_robots=2",
+                f"out={tmp_path / 'actions.json'}"])
+    report = json.loads(out.stdout[out.stdout.index("{"):])
+    assert report["samples"] == 12 and report["algo"] == "td3" and len(report["dims"]) == 2
+    assert [(d["low"], d["high"]) for d in report["dims"]] == [(0.0, 1.0), (-1.0, 1.0)]
+    assert all(d["low"] <= d["min"] <= d["mean"] <= d["max"] <= d["high"] for d in report["dims"])
+    assert json.loads((tmp_path / "actions.json").read_text())["dims"] == report["dims"]
+    bad = subprocess.run([PY, "-m", "tb3nav.recipes.probe_actions", f"policy={run_dir}", "tolerance=0.7",
+                          f"out={tmp_path / 'bad.json'}"], cwd=ROOT, env=subprocess_env(), capture_output=True,
+                         text=True, timeout=90)
+    assert bad.returncode == 2 and "tolerance" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.json").exists()

@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_module
 from test_platform_report import write_run
 from tb3nav.platform.benchmark_page import BenchmarkTable, records_markdown
 from tb3nav.platform.study_pages import README_END, README_START, rewrite_region
-from tb3nav.recipes.report import COMPARISON_END, COMPARISON_START, comparison_paragraphs, report
+from tb3nav.recipes.report import ACTION_PROBE, COMPARISON_END, COMPARISON_START, comparison_paragraphs, report
 
 README = f"# title\n\nintro\n\n{README_START}\nold table\n{README_END}\n\n## after\n"
 
@@ -62,12 +62,17 @@ def test_the_comparison_paragraphs_name_each_row_against_the_study(tmp_path):
         write_run(tmp_path / "results", "dreamerv3_small", 1, 360, seed, [(5000, 0.5), (10000, 1.0)])
     write_run(tmp_path / "results", "td3", 4, 10, 0, [(5000, 0.2), (10000, 0.4)])  # the study: 94 %
     write_run(tmp_path / "results", "td3", 5, 10, 0, [(5000, 0.9), (10000, 0.88)])  # the study: 93 %
+    # S5's action probe found every action on a bound at most steps; S4's, at fewer than half
+    for stage, share in ((4, 0.4), (5, 0.6)):
+        probe = tmp_path / "results" / "td3" / f"stage{stage}-beams10-seed0" / ACTION_PROBE
+        probe.write_text(json.dumps({"share_all_on_bounds": share}))
     cells = report(report_config(tmp_path))
     text = comparison_paragraphs(cells)
     ten, three_sixty = text.split("\n\n")
     assert ten.startswith("**10 beams, against the study.**") and three_sixty.startswith("**360 beams")
     assert "TD3 (final evaluation, 1 seed): 64 % against the study's 94 % over 2 of 6 stages; below it on S4 " \
-           "(40 vs 94); within 10 points on 1; still rising at the budget on S4; stale (†): S4, S5." in ten
+           "(40 vs 94); within 10 points on 1; still rising at the budget on S4; actions saturated on the action " \
+           f"bounds ({ACTION_PROBE}) on S5; stale (†): S4, S5." in ten
     assert "DDPG: no runs yet." in ten and "SAC: no runs yet." in three_sixty
     assert "DreamerV3 (best evaluation, 3 seeds): 100 % against the study's 100 % over 1 of 6 stages; within 10 " \
            "points on 1; the study's figure inside our 95 % interval on 1 of 1; stale (†): S1." in three_sixty

@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from conftest import compose_config
 from tb3nav.platform.curriculum import curriculum_links
+from tb3nav.recipes.report import ACTION_PROBE
 from tb3nav.recipes.study import StudyRunConfig, finished_runs, run_study
 
 STUDY_ROWS = {"dreamerv3_small": "DreamerV3", "dreamerv3": "DreamerV3", "sac": "SAC", "td3": "TD3", "ddpg": "DDPG"}
@@ -95,6 +96,8 @@ def test_the_study_path_trains_a_chain_through_joblib_then_exports_and_reports(t
     link = json.loads((results / "stage5-beams10-seed0" / "eval.json").read_text())
     assert link["init_from"]["path"] == str(tmp_path / "runs" / "td3" / "stage4-beams10-seed0" / "last.pt")
     assert (results / "stage5-beams10-seed0" / "policy.pt").is_file()
+    probe = json.loads((results / "stage5-beams10-seed0" / ACTION_PROBE).read_text())  # the report probed its policy
+    assert probe["algo"] == "td3" and probe["samples"] == 64 * 8
     cells = json.loads((tmp_path / "results" / "study" / "table.json").read_text())
     filled = {(c["algo"], c["stage"]) for c in cells if c["seeds"]}
     assert filled == {("TD3", 4), ("TD3", 5)}

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all report study study-quick chaos error-cases bench-env bench-learner demo agreement clean-venv
+.PHONY: install train test test-all report study study-quick chaos error-cases bench-env bench-learner profile-dreamer demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,11 @@ bench-env: $(STAMP)
 bench-learner: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'
 	$(PY) -m benchmarks.bench_learner $(ARGS)
+
+## Where a DreamerV3 update's time goes (loss pieces, backward, optimiser, top ops; ARGS="--compiled-networks": and
+## what compiling its networks buys) -> results/profile_dreamer.json
+profile-dreamer: $(STAMP)
+	$(PY) -m benchmarks.profile_dreamer $(ARGS)
 
 ## Tensor vs PyBullet LIDAR agreement -> results/backend_agreement.json
 agreement: $(STAMP)

@@ -97,11 +97,13 @@ def _sb3_learner(algo_name: str, cfg, algo):
                             spec.space.high.cpu().numpy())
 
 
-def bench_one(
-    algo_name: str, beams: int, *, min_time: float, min_updates: int, num_robots: int, preset: str | None = None,
-    threads: int = 1, sb3: bool = True, extra: tuple[str, ...] = (),
-) -> dict:
-    torch.set_num_threads(threads)
+def build_learners(
+    algo_name: str, beams: int, *, num_robots: int, preset: str | None = None, extra: tuple[str, ...] = (),
+    copies: int = 1,
+):
+    """``(cfg, learners, replay)``: ``copies`` instances of the algorithm, built exactly as ``tb3nav-train`` builds
+    it on the tensor backend (the copies share the first one's weights), and the first one's replay buffer filled
+    with a random rollout of the batched env. Call :func:`register_configs` first."""
     overrides = [f"algo={algo_name}", f"env.beams={beams}", "env.backend=tensor", f"env.num_robots={num_robots}",
                  *extra]
     if preset:
@@ -111,15 +113,27 @@ def bench_one(
     cfg = apply_algo_preset(cfg)
     env = make_env_stack(cfg.env, seed=0, num_robots=num_robots)
     try:
-        algo = resolve_callable(cfg.algo.builder)(cfg.algo, env, torch.device("cpu"))
-        env = finish_env_stack(env, algo)
-        replay = algo.make_replay_buffer()
+        build = resolve_callable(cfg.algo.builder)
+        learners = [build(cfg.algo, env, torch.device("cpu")) for _ in range(copies)]
+        for learner in learners[1:]:
+            learner.load_state_dict(learners[0].state_dict())
+        env = finish_env_stack(env, learners[0])
+        replay = learners[0].make_replay_buffer()
         # Enough random transitions for any sampler: DreamerV3 needs a full slice in every robot's stream.
         steps = max(256, 2 * int(getattr(cfg.algo, "seq_len", 64)))
         with torch.no_grad():
             replay.extend(env.rollout(steps, break_when_any_done=False))
     finally:
         env.close()
+    return cfg, learners, replay
+
+
+def bench_one(
+    algo_name: str, beams: int, *, min_time: float, min_updates: int, num_robots: int, preset: str | None = None,
+    threads: int = 1, sb3: bool = True, extra: tuple[str, ...] = (),
+) -> dict:
+    torch.set_num_threads(threads)
+    cfg, (algo,), replay = build_learners(algo_name, beams, num_robots=num_robots, preset=preset, extra=extra)
     batch = replay.sample()
     warmup_s = _timed(lambda: [algo.update(replay.sample()) for _ in range(2)])[0]
     flops = matmul_flops(algo.update, replay.sample(), updates=int(cfg.algo.get("actor_delay", 1)))

@@ -51,6 +51,41 @@ def test_bench_learner_matmul_flops_count_the_products():
     assert matmul_flops(lambda x: (torch.relu(x @ b) * 3).sum().backward(), a) == 2 * (2 * 8 * 16 * 4)
 
 
+def test_profile_dreamer_splits_an_update_into_its_pieces(tmp_path):
+    from benchmarks.profile_dreamer import PIECES
+
+    out = tmp_path / "profile.json"
+    _run(["benchmarks.profile_dreamer", "--algo", "dreamerv3", "--preset", "debug", "--updates", "2",
+          "--out", str(out)], ROOT)
+    record = json.loads(out.read_text())
+    pieces = record["pieces_cpu_s"]
+    assert list(pieces) == list(PIECES)
+    # Every hook fired: each loss forward, the backward and the optimiser step took time inside the update.
+    assert all(pieces[name] > 0 for name in PIECES if name != "rest_of_update")
+    assert sum(pieces.values()) == pytest.approx(record["update_cpu_s"], abs=1e-4)
+    assert pieces["actor_loss"] < record["update_cpu_s"] and pieces["rest_of_update"] > -1e-3
+    assert 0 < record["matmul_share"] < 1 and record["aten_calls"] > 0
+    times = [op["self_cpu_s"] for op in record["top_ops"]]
+    assert times == sorted(times, reverse=True) and "compiled_networks" not in record
+
+
+def test_profile_dreamer_refuses_a_model_free_algo(tmp_path):
+    out = subprocess.run([PY, "-m", "benchmarks.profile_dreamer", "--algo", "sac", "--out", str(tmp_path / "p.json")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.strip().splitlines() == [
+        "error: --algo: 'sac' is not a DreamerV3 config; allowed: dreamerv3, dreamerv3_small"]
+    assert not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.slow  # a cold Inductor compile of the 13 networks takes minutes on two cores
+def test_compiled_networks_update_as_the_eager_ones():
+    from benchmarks.profile_dreamer import build_learners, compare_compiled, register_configs
+
+    register_configs()
+    _, (eager, compiled), replay = build_learners("dreamerv3", 10, num_robots=8, preset="debug", copies=2)
+    result = compare_compiled(eager, compiled, replay, updates=1)
+    assert result["networks"] >= 10 and result["first_update_max_rel_diff"] < 1e-5
+
 @pytest.mark.parametrize("name", ["sac", "td3"])
 def test_sb3_reference_trains_at_the_given_sizes(name):
     pytest.importorskip("stable_baselines3")

@@ -1,7 +1,9 @@
 """Where the time of one DreamerV3 ``update()`` goes, piece by piece, and what compiling its networks buys, as JSON.
 
-    python -m benchmarks.profile_dreamer [--algo dreamerv3_small] [--beams 360] [--threads 1] [--updates 4]
+    python -m benchmarks.profile_dreamer [--algo dreamerv3_small] [--beams 360] [--threads 1,2] [--updates 4]
                                          [--compiled-networks] [--out results/profile_dreamer.json]
+
+One record per thread count (a list in the JSON file).
 
 ``pieces_cpu_s``: process CPU seconds per update (mean over ``--updates`` fresh replay samples) of the pieces that
 TorchRL's ``DreamerV3Loss.forward`` composes, timed by forward hooks on the loss modules and step hooks on the
@@ -187,26 +189,31 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="dreamerv3_small", help="a DreamerV3 algo config: dreamerv3, dreamerv3_small")
     parser.add_argument("--beams", type=int, default=360)
-    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--threads", default="1,2", help="torch intra-op threads, one record each: N or N,M")
     parser.add_argument("--updates", type=int, default=4, help="timed updates per measurement")
     parser.add_argument("--preset", default=None, help="an algo preset, e.g. debug (smoke runs)")
     parser.add_argument("--compiled-networks", action="store_true", help="also time a copy with compiled networks")
     parser.add_argument("--out", default="results/profile_dreamer.json")
     args = parser.parse_args(argv)
+    threads_list = [int(t) for t in args.threads.split(",") if t.strip().isdigit() and int(t) >= 1]
     problem = (f"--algo: {args.algo!r} is not a DreamerV3 config; allowed: dreamerv3, dreamerv3_small"
                if args.algo not in ("dreamerv3", "dreamerv3_small")
-               else f"--updates: {args.updates}; allowed: an integer >= 1" if args.updates < 1 else None)
+               else f"--updates: {args.updates}; allowed: an integer >= 1" if args.updates < 1
+               else f"--threads: {args.threads!r}; allowed: integers >= 1, comma-separated"
+               if len(threads_list) != len(args.threads.split(",")) else None)
     if problem:
         sys.stderr.write(f"error: {problem}\n")
         raise SystemExit(2)
     register_configs()
-    record = profile(args.algo, args.beams, threads=args.threads, updates=args.updates, preset=args.preset,
-                     compiled=args.compiled_networks)
+    records = []
+    for threads in threads_list:
+        records.append(profile(args.algo, args.beams, threads=threads, updates=args.updates, preset=args.preset,
+                               compiled=args.compiled_networks))
+        print(json.dumps(records[-1]), flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=1) + "\n")
-    print(json.dumps(record))
-    print(f"wrote {out}")
+    out.write_text(json.dumps(records, indent=1) + "\n")
+    print(f"wrote {len(records)} records to {out}")
 
 
 if __name__ == "__main__":

@@ -56,8 +56,9 @@ def test_profile_dreamer_splits_an_update_into_its_pieces(tmp_path):
 
     out = tmp_path / "profile.json"
     _run(["benchmarks.profile_dreamer", "--algo", "dreamerv3", "--preset", "debug", "--updates", "2",
-          "--out", str(out)], ROOT)
-    record = json.loads(out.read_text())
+          "--threads", "1", "--out", str(out)], ROOT)
+    (record,) = json.loads(out.read_text())
+    assert record["threads"] == 1
     pieces = record["pieces_cpu_s"]
     assert list(pieces) == list(PIECES)
     # Every hook fired: each loss forward, the backward and the optimiser step took time inside the update.
@@ -69,11 +70,14 @@ def test_profile_dreamer_splits_an_update_into_its_pieces(tmp_path):
     assert times == sorted(times, reverse=True) and "compiled_networks" not in record
 
 
-def test_profile_dreamer_refuses_a_model_free_algo(tmp_path):
-    out = subprocess.run([PY, "-m", "benchmarks.profile_dreamer", "--algo", "sac", "--out", str(tmp_path / "p.json")],
+@pytest.mark.parametrize("option, error", [
+    (["--algo", "sac"], "--algo: 'sac' is not a DreamerV3 config; allowed: dreamerv3, dreamerv3_small"),
+    (["--threads", "1,x"], "--threads: '1,x'; allowed: integers >= 1, comma-separated"),
+])
+def test_profile_dreamer_refuses_bad_options_in_one_line(tmp_path, option, error):
+    out = subprocess.run([PY, "-m", "benchmarks.profile_dreamer", *option, "--out", str(tmp_path / "p.json")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 2 and out.stderr.strip().splitlines() == [
-        "error: --algo: 'sac' is not a DreamerV3 config; allowed: dreamerv3, dreamerv3_small"]
+    assert out.returncode == 2 and out.stderr.strip().splitlines() == [f"error: {error}"]
     assert not (tmp_path / "p.json").exists()
 
 

@@ -50,9 +50,8 @@ bench-learner: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'
 	$(PY) -m benchmarks.bench_learner $(ARGS)
 
-## Where a DreamerV3 update's time goes, at 1 and 2 threads (loss pieces, backward, optimiser, top ops;
-## ARGS="--compiled-networks": and
-## what compiling its networks buys) -> results/profile_dreamer.json
+## Where a DreamerV3 update's time goes, at 1 and 2 threads: the loss pieces, backward, optimiser and top ops
+## (ARGS="--compiled-networks": also what compiling its networks buys) -> results/profile_dreamer.json
 profile-dreamer: $(STAMP)
 	$(PY) -m benchmarks.profile_dreamer $(ARGS)
 

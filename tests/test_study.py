@@ -22,9 +22,9 @@ from tb3nav.recipes.study import StudyRunConfig, finished_runs, run_study
 STUDY_ROWS = {"dreamerv3_small": "DreamerV3", "dreamerv3": "DreamerV3", "sac": "SAC", "td3": "TD3", "ddpg": "DDPG"}
 
 
-def _study_config(grid: str) -> StudyRunConfig:
+def _study_config(grid: str, *overrides: str) -> StudyRunConfig:
     with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
-        return OmegaConf.to_object(compose("study_run", overrides=[f"study_grid={grid}"]))
+        return OmegaConf.to_object(compose("study_run", overrides=[f"study_grid={grid}", *overrides]))
 
 
 def _jobs(options: StudyRunConfig, grid: str) -> list[list[str]]:
@@ -62,6 +62,14 @@ def test_the_full_grid_is_the_studys_table_at_its_budget():
     assert max(r["budget"] for r in runs) <= 100_000
     assert all(r["chain"] == [4, 5, 6] for r in runs if r["stage"] >= 4), "stages 5 and 6 continue the chain"
     assert len(runs) == len({(r["row"], r["beams"], r["stage"], r["seed"]) for r in runs}), "a run twice"
+
+
+def test_hydra_deletion_leaves_one_grid_of_the_full_study():
+    # docs/training.md: `make study ARGS="'~grids.model_free' '~grids.dreamerv3_seed0'"` trains the later seeds only
+    options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_seed0")
+    assert list(options.grids) == ["dreamerv3_beams360_seeds12"]
+    assert {(r["row"], r["beams"], r["stage"], r["seed"]) for r in _runs(options)} \
+        == {("DreamerV3", 360, stage, seed) for stage in range(1, 7) for seed in (1, 2)}
 
 
 def test_the_quick_grid_is_two_stages_two_algorithms_two_seeds_under_runs():

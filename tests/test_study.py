@@ -65,11 +65,13 @@ def test_the_full_grid_is_the_studys_table_at_its_budget():
 
 
 def test_hydra_deletion_leaves_one_grid_of_the_full_study():
-    # docs/training.md: `make study ARGS="'~grids.model_free' '~grids.dreamerv3_seed0'"` trains the later seeds only
-    options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_seed0")
-    assert list(options.grids) == ["dreamerv3_beams360_seeds12"]
-    assert {(r["row"], r["beams"], r["stage"], r["seed"]) for r in _runs(options)} \
-        == {("DreamerV3", 360, stage, seed) for stage in range(1, 7) for seed in (1, 2)}
+    # docs/training.md: `make study ARGS="'~grids.model_free' ..."` trains DreamerV3's long runs only
+    options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_seed0", "~grids.dreamerv3_beams10_seed0_s23",
+                            "~grids.dreamerv3_beams360_seeds12")
+    assert list(options.grids) == ["dreamerv3_beams360_long"]
+    runs = _runs(options)
+    assert [(r["stage"], r["seed"]) for r in runs] == [(2, 0), (3, 0), (2, 1), (3, 1), (2, 2), (3, 2)], "seed by seed"
+    assert {(r["row"], r["beams"], r["budget"]) for r in runs} == {("DreamerV3", 360, 100_000)}
 
 
 def test_the_quick_grid_is_two_stages_two_algorithms_two_seeds_under_runs():

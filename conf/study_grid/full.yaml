@@ -7,10 +7,14 @@
 #
 # Budgets per run, sized to what two CPU cores give (results/bench_learner.json), far below the study's (model-free
 # 97k-1.48M env steps, DreamerV3 161k-535k):
-#   SAC, TD3, DDPG  20,000 env steps
-#   DreamerV3       30,000 env steps  (one update every 8 env steps)
+#   SAC, TD3, DDPG                          20,000 env steps
+#   DreamerV3, 10 beams; 360 beams S1, S4-6  30,000 env steps  (one update every 8 env steps)
+#   DreamerV3, 360 beams S2, S3             100,000 env steps  (the issue's cap: at 30k both were still far from 90 %)
+# train.total_env_steps is outside the run's config hash, so a finished run whose budget is raised resumes from its
+# last checkpoint and goes on as a run of the larger budget would have.
 # The measured wall clock per run: docs/training.md, "The study".
-# The grids run in this order: the model-free rows, DreamerV3's seed 0, then its seeds 1 and 2 at 360 beams.
+# The grids run in this order: the model-free rows, DreamerV3's seed 0, its seeds 1 and 2 at 360 beams, then its
+# long runs (S2, S3 at 360 beams, seed by seed).
 runs_root: runs/study
 results_root: results
 jobs:
@@ -26,14 +30,26 @@ grids:
     - seed=0
     - train.total_env_steps=20000
   dreamerv3_seed0:
-    - train.curriculum=[4,5,6],[1],[2],[3]
+    - train.curriculum=[4,5,6],[1]
     - algo=dreamerv3_small
     - env.beams=360,10
     - seed=0
     - train.total_env_steps=30000
+  dreamerv3_beams10_seed0_s23:
+    - train.curriculum=[2],[3]
+    - algo=dreamerv3_small
+    - env.beams=10
+    - seed=0
+    - train.total_env_steps=30000
   dreamerv3_beams360_seeds12:
-    - train.curriculum=[4,5,6],[1],[2],[3]
+    - train.curriculum=[4,5,6],[1]
     - algo=dreamerv3_small
     - env.beams=360
     - seed=1,2
     - train.total_env_steps=30000
+  dreamerv3_beams360_long:
+    - seed=0,1,2
+    - train.curriculum=[2],[3]
+    - algo=dreamerv3_small
+    - env.beams=360
+    - train.total_env_steps=100000

@@ -14,7 +14,7 @@
 # last checkpoint and goes on as a run of the larger budget would have.
 # The measured wall clock per run: docs/training.md, "The study".
 # The grids run in this order: the model-free rows, DreamerV3's seed 0, its seeds 1 and 2 at 360 beams, then its
-# long runs (S2, S3 at 360 beams, seed by seed).
+# long runs (S3 then S2 at 360 beams; seeds 1 and 2 before 0, whose 30k runs' checkpoints were lost with a work tree).
 runs_root: runs/study
 results_root: results
 jobs:
@@ -48,8 +48,8 @@ grids:
     - seed=1,2
     - train.total_env_steps=30000
   dreamerv3_beams360_long:
-    - seed=0,1,2
-    - train.curriculum=[2],[3]
+    - train.curriculum=[3],[2]
+    - seed=1,2,0
     - algo=dreamerv3_small
     - env.beams=360
     - train.total_env_steps=100000

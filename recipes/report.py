@@ -101,14 +101,25 @@ def still_rising(cell: Cell) -> bool:
 
 
 def probe_missing_actions(cells: Sequence[Cell]) -> None:
-    """Write the action probe of every results folder that has a policy and no probe yet. A stale policy today's
+    """Write the action probe of every results folder that has a policy and no probe of it yet. A stale policy today's
     code cannot rebuild is named on stderr and left unprobed."""
     for folder in sorted({Path(f) for c in cells for f in c.folders}):
-        if (folder / POLICY_NAME).is_file() and not (folder / ACTION_PROBE).is_file():
+        if (folder / POLICY_NAME).is_file() and not _probe_is_current(folder):
             try:
                 probe_actions(folder / POLICY_NAME, out=folder / ACTION_PROBE)
             except CheckpointError as error:
                 print(f"action probe skipped: {error}", file=sys.stderr)
+
+
+def _probe_is_current(folder: Path) -> bool:
+    """Whether ``folder``'s action probe is of its present policy (made at its ``eval.json``'s env step): a run
+    trained on to a larger budget and exported again brings a new policy, and its old probe no longer applies."""
+    probe, summary = folder / ACTION_PROBE, folder / "eval.json"
+    if not probe.is_file():
+        return False
+    if not summary.is_file():
+        return True
+    return json.loads(probe.read_text()).get("env_steps") == json.loads(summary.read_text()).get("env_steps")
 
 
 def saturated(cell: Cell) -> bool:

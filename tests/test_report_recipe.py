@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from hydra import compose, initialize_config_module
@@ -102,3 +103,23 @@ def test_benchmark_pages_tolerate_missing_and_other_shapes(tmp_path, content, ex
         path.write_text(content)
     assert expected in records_markdown(path, BenchmarkTable(file="bench.json", title="x", command="make x",
                                                              columns=["n", "rate", "d.rate"]))
+
+
+def test_the_action_probe_is_redone_when_a_longer_run_replaced_the_policy(tmp_path, monkeypatch):
+    # A run trained on to a larger budget and exported again brings a new policy.pt; the probe of the old one goes.
+    import tb3nav.recipes.report as report_recipe
+
+    probed = []
+    monkeypatch.setattr(report_recipe, "probe_actions", lambda policy, out: probed.append(Path(out).parent.name))
+    folders = {}
+    for name, probe_steps in (("current", 100032), ("older", 30016), ("none", None)):
+        folder = folders[name] = tmp_path / name
+        folder.mkdir()
+        (folder / "policy.pt").write_bytes(b"")
+        (folder / "eval.json").write_text(json.dumps({"env_steps": 100032}))
+        if probe_steps is not None:
+            (folder / ACTION_PROBE).write_text(json.dumps({"env_steps": probe_steps}))
+
+    cell = SimpleNamespace(folders=[str(f) for f in folders.values()])
+    report_recipe.probe_missing_actions([cell])
+    assert sorted(probed) == ["none", "older"]

@@ -115,12 +115,11 @@ def test_the_study_path_trains_a_chain_through_joblib_then_exports_and_reports(t
 
 def test_the_readme_states_the_full_grids_budgets():
     # The README's sentence on budgets is typed by hand: it must say what conf/study_grid/full.yaml runs.
-    runs = _runs(_study_config("full"))
-    budgets = {(r["row"], r["beams"], r["stage"]): r["budget"] for r in runs}
-    assert {b for (row, _, _), b in budgets.items() if row != "DreamerV3"} == {20_000}
-    long = {(beams, stage) for (row, beams, stage), b in budgets.items() if row == "DreamerV3" and b == 100_000}
-    assert long == {(360, 2), (360, 3)}
-    assert {b for (row, beams, stage), b in budgets.items() if row == "DreamerV3" and (beams, stage) not in long} \
+    runs = _runs(_study_config("full"))  # every seed's run, so that no seed's budget hides behind another's
+    assert {r["budget"] for r in runs if r["row"] != "DreamerV3"} == {20_000}
+    long = {(r["row"], r["beams"], r["stage"]) for r in runs if r["budget"] == 100_000}
+    assert long == {("DreamerV3", 360, 2), ("DreamerV3", 360, 3)}
+    assert {r["budget"] for r in runs if r["row"] == "DreamerV3" and (r["row"], r["beams"], r["stage"]) not in long} \
         == {30_000}
     readme = " ".join((Path(__file__).parents[1] / "README.md").read_text().split())
     assert ("Budgets, in env steps per run: SAC, TD3 and DDPG 20,000; DreamerV3 30,000, and 100,000 on stages 2 and 3 "

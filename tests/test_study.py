@@ -66,11 +66,11 @@ def test_the_full_grid_is_the_studys_table_at_its_budget():
 
 def test_hydra_deletion_leaves_one_grid_of_the_full_study():
     # docs/training.md: `make study ARGS="'~grids.model_free' ..."` trains DreamerV3's long runs only
-    options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_seed0", "~grids.dreamerv3_beams10_seed0_s23",
-                            "~grids.dreamerv3_beams360_seeds12")
+    options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_beams10", "~grids.dreamerv3_beams360_s1")
     assert list(options.grids) == ["dreamerv3_beams360_long"]
     runs = _runs(options)
-    assert [(r["stage"], r["seed"]) for r in runs] == [(3, 1), (3, 2), (3, 0), (2, 1), (2, 2), (2, 0)]
+    assert [(r["stage"], r["seed"]) for r in runs] == [(3, 1), (3, 2), (3, 0), (2, 1), (2, 2), (2, 0)] + [
+        (stage, seed) for seed in (1, 2, 0) for stage in (4, 5, 6)]
     assert {(r["row"], r["beams"], r["budget"]) for r in runs} == {("DreamerV3", 360, 100_000)}
 
 
@@ -118,9 +118,9 @@ def test_the_readme_states_the_full_grids_budgets():
     runs = _runs(_study_config("full"))  # every seed's run, so that no seed's budget hides behind another's
     assert {r["budget"] for r in runs if r["row"] != "DreamerV3"} == {20_000}
     long = {(r["row"], r["beams"], r["stage"]) for r in runs if r["budget"] == 100_000}
-    assert long == {("DreamerV3", 360, 2), ("DreamerV3", 360, 3)}
+    assert long == {("DreamerV3", 360, stage) for stage in range(2, 7)}
     assert {r["budget"] for r in runs if r["row"] == "DreamerV3" and (r["row"], r["beams"], r["stage"]) not in long} \
         == {30_000}
     readme = " ".join((Path(__file__).parents[1] / "README.md").read_text().split())
-    assert ("Budgets, in env steps per run: SAC, TD3 and DDPG 20,000; DreamerV3 30,000, and 100,000 on stages 2 and 3 "
+    assert ("Budgets, in env steps per run: SAC, TD3 and DDPG 20,000; DreamerV3 30,000, and 100,000 on stages 2 to 6 "
             "at 360 beams") in readme

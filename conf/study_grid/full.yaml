@@ -8,13 +8,14 @@
 # Budgets per run, sized to what two CPU cores give (results/bench_learner.json), far below the study's (model-free
 # 97k-1.48M env steps, DreamerV3 161k-535k):
 #   SAC, TD3, DDPG                          20,000 env steps
-#   DreamerV3, 10 beams; 360 beams S1, S4-6  30,000 env steps  (one update every 8 env steps)
-#   DreamerV3, 360 beams S2, S3             100,000 env steps  (the issue's cap: at 30k both were still far from 90 %)
+#   DreamerV3, 10 beams; 360 beams S1       30,000 env steps  (one update every 8 env steps)
+#   DreamerV3, 360 beams S2-6              100,000 env steps  (the issue's cap: at 30k none was at 90 %)
 # train.total_env_steps is outside the run's config hash, so a finished run whose budget is raised resumes from its
 # last checkpoint and goes on as a run of the larger budget would have.
 # The measured wall clock per run: docs/training.md, "The study".
-# The grids run in this order: the model-free rows, DreamerV3's seed 0, its seeds 1 and 2 at 360 beams, then its
-# long runs (S3 then S2 at 360 beams; seeds 1 and 2 before 0, whose 30k runs' checkpoints were lost with a work tree).
+# The grids run in this order: the model-free rows, DreamerV3 at 10 beams, at 360 beams on S1, then its long runs
+# (S3, S2, then the 4 -> 5 -> 6 chain at 360 beams; seeds 1 and 2 before 0, whose 30k checkpoints were lost with a
+# work tree).
 runs_root: runs/study
 results_root: results
 jobs:
@@ -29,26 +30,20 @@ grids:
     - env.beams=10,360
     - seed=0
     - train.total_env_steps=20000
-  dreamerv3_seed0:
-    - train.curriculum=[4,5,6],[1]
-    - algo=dreamerv3_small
-    - env.beams=360,10
-    - seed=0
-    - train.total_env_steps=30000
-  dreamerv3_beams10_seed0_s23:
-    - train.curriculum=[2],[3]
+  dreamerv3_beams10:
+    - train.curriculum=[4,5,6],[1],[2],[3]
     - algo=dreamerv3_small
     - env.beams=10
     - seed=0
     - train.total_env_steps=30000
-  dreamerv3_beams360_seeds12:
-    - train.curriculum=[4,5,6],[1]
+  dreamerv3_beams360_s1:
+    - train.curriculum=[1]
     - algo=dreamerv3_small
     - env.beams=360
-    - seed=1,2
+    - seed=0,1,2
     - train.total_env_steps=30000
   dreamerv3_beams360_long:
-    - train.curriculum=[3],[2]
+    - train.curriculum=[3],[2],[4,5,6]
     - seed=1,2,0
     - algo=dreamerv3_small
     - env.beams=360

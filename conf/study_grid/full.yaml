@@ -2,7 +2,8 @@
 # The whole study from scratch (`make study`, issue 18): 360 beams, DreamerV3 (the dreamerv3_small preset) on all
 # six stages with 3 seeds, SAC / TD3 / DDPG with 1 seed; 10 beams, all four algorithms with 1 seed. Each job is a
 # chain (train.curriculum): stages 1, 2 and 3 alone, stages 4 -> 5 -> 6 one after another, 5 and 6 starting from the
-# previous link's final checkpoint (each link has the whole budget). Chains first, so the two workers end together.
+# previous link's final checkpoint (each link has the whole budget). Chains first, so the two workers end together,
+# except in the long grid, whose chain comes last (the order below).
 # Two jobs side by side (joblib), one torch thread each: the two cores of the reference machine.
 #
 # Budgets per run, sized to what two CPU cores give (results/bench_learner.json), far below the study's (model-free

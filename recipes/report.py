@@ -29,6 +29,7 @@ from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
 from tb3nav.platform.study_pages import rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
+from tb3nav.recipes.best_policy import publish_best_policy, results_folder
 from tb3nav.recipes.probe_actions import probe_actions
 
 
@@ -193,10 +194,13 @@ def _write_comparison(readme: Path, cells: Sequence[Cell]) -> None:
 
 
 def report(cfg: DictConfig) -> list[Cell]:
-    """Export ``cfg.runs``, then write every table, figure and page, the action probes that are missing (and,
-    where the README has the comparison region, its paragraphs); returns the cells."""
+    """Export ``cfg.runs`` (with their best evaluation's policy where it beats the final one), then write every
+    table, figure and page, the action probes that are missing (and, where the README has the comparison region,
+    its paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
     cells = write_report(**vars(options))
+    for run in options.runs:
+        publish_best_policy(run, results_folder(run, options.results_root))
     probe_missing_actions(cells)
     if options.readme:
         _write_comparison(Path(options.readme), cells)

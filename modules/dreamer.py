@@ -66,6 +66,7 @@ from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3O
 from tb3nav.modules.policies import FixedExplorationPolicy
 from tb3nav.modules.replay import RewardCentredSliceSampler
 from tb3nav.modules.world_model import (
+    POLICY_DISTRIBUTIONS,
     WorldModelSizes,
     build_actor,
     build_continuation_model,
@@ -122,6 +123,7 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     critic_units: int = 256
     policy_min_std: float = 0.1
     policy_max_std: float = 1.0
+    policy_dist: str = "tanh_normal"
     imagination_horizon: int = 15
     discount: float = 0.997
     lmbda: float = 0.95
@@ -179,6 +181,8 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
         require(self.deter % self.num_blocks == 0, "algo.deter", self.deter,
                 f"it must be divisible by algo.num_blocks ({self.num_blocks})")
         require(0.0 < self.discount < 1.0, "algo.discount", self.discount, "it must be in (0, 1)")
+        require(self.policy_dist in POLICY_DISTRIBUTIONS, "algo.policy_dist", self.policy_dist,
+                f"it must be one of {', '.join(POLICY_DISTRIBUTIONS)}")
         require(0.0 <= self.lmbda <= 1.0, "algo.lmbda", self.lmbda, "it must be in [0, 1]")
         require(0.0 <= self.unimix < 1.0, "algo.unimix", self.unimix, "it must be in [0, 1)")
         require(0.0 < self.slow_critic_tau <= 1.0, "algo.slow_critic_tau", self.slow_critic_tau, "it must be in (0, 1]")
@@ -320,7 +324,8 @@ class DreamerV3(Algorithm):
             self.imagination_env = build_imagination_env(self.parts, sizes, action_spec, device=self.device)
             self.continuation = build_continuation_model(self.parts)
             self.actor = build_actor(sizes, action_spec, depth=cfg.actor_layers, num_cells=cfg.actor_units,
-                                     min_std=cfg.policy_min_std, max_std=cfg.policy_max_std)
+                                     min_std=cfg.policy_min_std, max_std=cfg.policy_max_std,
+                                     dist=cfg.policy_dist)
             self.critic = build_critic(sizes, depth=cfg.critic_layers, num_cells=cfg.critic_units)
 
     def _part_weights(self, observation_slices: Mapping[str, slice] | None) -> dict[str, tuple[slice, float]]:

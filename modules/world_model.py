@@ -41,6 +41,7 @@ from torchrl.modules import (
     RSSMRolloutV3,
     SymExpTwoHot,
     TanhNormal,
+    TruncatedNormal,
     WorldModelWrapper,
 )
 from torchrl.objectives.dreamer_v3 import symexp, symlog
@@ -54,6 +55,8 @@ __all__ = [
     "build_imagination_env",
     "build_continuation_model",
     "BoundedActorNet",
+    "TanhLocTruncatedNormal",
+    "POLICY_DISTRIBUTIONS",
     "build_actor",
     "build_critic",
 ]
@@ -273,9 +276,27 @@ class BoundedActorNet(nn.Module):
         return self.loc_head(hidden), scale
 
 
+class TanhLocTruncatedNormal(TruncatedNormal):
+    """DreamerV3's ``trunc_normal`` actor (``danijar/dreamerv3`` ``nets.py``, ``Dist``): a normal around
+    ``tanh(loc)`` with the unit-box ``scale``, truncated to the box, both mapped affinely onto ``[low, high]``. Its
+    entropy is analytic, bounded below by that of the smallest std."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor, low: torch.Tensor, high: torch.Tensor):
+        half = (high - low) / 2
+        super().__init__(low + half * (torch.tanh(loc) + 1), scale * half, low=low, high=high, tanh_loc=False)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return self.mode  # DreamerV3 acts on the mode; TorchRL's default here is the truncated mean
+
+
+#: ``algo.policy_dist``: the actor's distribution over its net's (pre-tanh ``loc``, ``scale``).
+POLICY_DISTRIBUTIONS = {"tanh_normal": TanhNormal, "trunc_normal": TanhLocTruncatedNormal}
+
+
 def build_actor(
     sizes: WorldModelSizes, action_spec: Bounded, *, depth: int, num_cells: int, min_std: float = 0.1,
-    max_std: float = 1.0,
+    max_std: float = 1.0, dist: str = "tanh_normal",
 ) -> ProbabilisticTensorDictSequential:
     """``[state, belief] -> action`` in the spec's box (``TanhNormal(low, high)``), with ``action_log_prob``.
 
@@ -292,7 +313,7 @@ def build_actor(
         ProbabilisticTensorDictModule(
             ["loc", "scale"],
             ["action"],
-            distribution_class=TanhNormal,
+            distribution_class=POLICY_DISTRIBUTIONS[dist],
             distribution_kwargs={"low": low.clone(), "high": high.clone()},
             default_interaction_type=InteractionType.RANDOM,
             return_log_prob=True,

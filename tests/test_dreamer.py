@@ -4,6 +4,7 @@ dicts, configs."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -15,8 +16,10 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.modules.distributions.utils import has_analytic_entropy
 
 from tb3nav.modules.dreamer import STORED_KEYS, DreamerV3, DreamerV3Config, build_dreamerv3, coerce_config
+from tb3nav.modules.world_model import TanhLocTruncatedNormal
 from tb3nav.platform.algorithm import Algorithm
 
 torch.set_num_threads(1)
@@ -283,8 +286,9 @@ def test_update_returns_every_loss_term_as_float(fixed_batch):
     assert all(isinstance(v, float) for v in metrics.values())
 
 
-def test_imagined_rollouts_have_the_horizon_and_spec_shapes(fixed_batch):
-    algo = make_algo()
+@pytest.mark.parametrize("policy_dist", ["tanh_normal", "trunc_normal"])
+def test_imagined_rollouts_have_the_horizon_and_spec_shapes(fixed_batch, policy_dist):
+    algo = make_algo(policy_dist=policy_dist)
     sizes, horizon = algo.sizes, algo.cfg.imagination_horizon
     start = TensorDict(state=torch.zeros(6, sizes.stoch * sizes.classes), belief=torch.randn(6, sizes.deter),
                        batch_size=[6])
@@ -302,6 +306,24 @@ def test_imagined_rollouts_have_the_horizon_and_spec_shapes(fixed_batch):
     one_hot = imagined["next", "state"].reshape(6, horizon, sizes.stoch, sizes.classes)
     assert torch.allclose(one_hot.sum(-1), torch.ones(6, horizon, sizes.stoch))
     assert losses["loss_actor"].shape == ()
+
+
+def test_trunc_normal_stays_in_the_box_with_an_entropy_floor_and_acts_on_its_mode():
+    low, high = torch.tensor([0.0, -1.0]), torch.tensor([1.0, 1.0])
+    loc = torch.tensor([[0.0, 0.0], [8.0, -8.0], [-3.0, 0.5]], requires_grad=True)
+    dist = TanhLocTruncatedNormal(loc, torch.full((3, 2), 0.1), low, high)
+    sample = dist.rsample((4000,))
+    assert ((sample >= low) & (sample <= high)).all()
+    # a mean on the bound still explores inside the box (a squashed sample would sit on the bound)
+    assert sample[:, 1, 0].min() < 0.9 and sample[:, 1, 1].max() > -0.9
+    expected_mode = low + (high - low) / 2 * (torch.tanh(loc.detach()) + 1)
+    assert torch.allclose(dist.deterministic_sample, expected_mode.clamp(low, high), atol=1e-6)
+    assert has_analytic_entropy(dist) and dist.entropy().requires_grad  # the entropy bonus has a gradient
+    entropy = dist.entropy().detach()
+    # at the smallest std the entropy is bounded below: at the centre by the normal's, on a bound by half of it
+    centre = 2 * (0.5 * math.log(2 * math.pi * math.e * 0.1**2)) + math.log(0.5)
+    assert abs(float(entropy[0]) - centre) < 1e-3 and float(entropy[1]) >= centre - 2 * math.log(2) - 1e-3
+    assert torch.allclose(-dist.log_prob(sample).detach().mean(0), entropy, atol=0.05)
 
 
 @pytest.mark.parametrize("use_reinforce", [True, False])
@@ -479,6 +501,8 @@ def test_bad_config_values_name_the_field():
         debug_config(deter=30, num_blocks=8)
     with pytest.raises(ValueError, match="algo.discount"):
         debug_config(discount=1.0)
+    with pytest.raises(ValueError, match="algo.policy_dist: 'normal' is not allowed; it must be one of tanh_normal"):
+        debug_config(policy_dist="normal")
     with pytest.raises(ValueError, match="unknown algo field"):
         coerce_config({"deterr": 3})
     with pytest.raises(ValueError, match="algo.cudagraph"):

@@ -93,7 +93,9 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     ``encoder_units``, ``decoder_layers`` x ``decoder_units``, ``head_layers`` x ``head_units`` (reward and
     continuation), ``num_bins``, ``unimix``, ``norm_eps``.
     Behaviour: ``actor_layers`` x ``actor_units``, ``critic_layers`` x ``critic_units``, ``policy_min_std`` /
-    ``policy_max_std``, ``imagination_horizon``, ``discount`` (see the module docstring), ``lmbda``,
+    ``policy_max_std``, ``policy_dist`` (``trunc_normal``, DreamerV3's: a normal around ``tanh(loc)`` truncated to
+    the action box; ``tanh_normal``: the squashed sample, whose entropy has no floor; see
+    :data:`tb3nav.modules.world_model.POLICY_DISTRIBUTIONS`), ``imagination_horizon``, ``discount`` (see the module docstring), ``lmbda``,
     ``entropy_bonus``, ``use_reinforce`` (REINFORCE gradients, DreamerV3's choice, or dynamics/reparameterised
     gradients through the model), ``return_norm_*`` (EMA of the 5-95 % return percentiles), ``slow_critic_*``.
     Losses: ``free_bits`` (nats), ``lambda_dynamic`` / ``lambda_representation`` (KL balancing), ``lambda_reco``,

@@ -20,6 +20,7 @@ same prior, reward, continuation and encoder instances (weight sharing by identi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +32,7 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from tensordict.utils import NestedKey
+from torch import distributions as D
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.model_based import DreamerEnv
@@ -41,7 +43,6 @@ from torchrl.modules import (
     RSSMRolloutV3,
     SymExpTwoHot,
     TanhNormal,
-    TruncatedNormal,
     WorldModelWrapper,
 )
 from torchrl.objectives.dreamer_v3 import symexp, symlog
@@ -249,7 +250,7 @@ def build_continuation_model(parts: WorldModelParts) -> TensorDictSequential:
 
 
 class BoundedActorNet(nn.Module):
-    """Actor trunk: ``DreamerV3MLP([belief, state])`` -> pre-tanh ``loc`` and ``scale`` of a :class:`TanhNormal`.
+    """Actor trunk: ``DreamerV3MLP([belief, state])`` -> pre-tanh ``loc`` and ``scale`` of the actor's distribution.
 
     ``scale = (max_std - min_std) * sigmoid(s + 2) + min_std`` (DreamerV3's bounded std, 0.1 .. 1.0); both heads
     start with weights x 0.01 (as TorchRL's recipe), so the initial policy is the centre of the action box with
@@ -276,18 +277,68 @@ class BoundedActorNet(nn.Module):
         return self.loc_head(hidden), scale
 
 
-class TanhLocTruncatedNormal(TruncatedNormal):
+class TanhLocTruncatedNormal(D.Distribution):
     """DreamerV3's ``trunc_normal`` actor (``danijar/dreamerv3`` ``nets.py``, ``Dist``): a normal around
-    ``tanh(loc)`` with the unit-box ``scale``, truncated to the box, both mapped affinely onto ``[low, high]``. Its
-    entropy is analytic, bounded below by that of the smallest std."""
+    ``tanh(loc)`` with the unit-box ``scale``, truncated to the box, both mapped affinely onto ``[low, high]``; its
+    entropy is analytic, bounded below by that of the smallest std, and its deterministic action is its mode.
+
+    The closed forms of a truncated normal (Burkardt, "The truncated normal distribution"), written out rather than
+    TorchRL's ``TruncatedNormal``: that one checks its bounds with data-dependent Python branches, which
+    ``torch.export`` (the ONNX export of a deployed policy) cannot trace.
+    """
+
+    arg_constraints = {}
+    has_rsample = True
+    #: keeps the inverse CDF off 0 and 1 (as TorchRL's truncated normal does)
+    eps = 1e-6
 
     def __init__(self, loc: torch.Tensor, scale: torch.Tensor, low: torch.Tensor, high: torch.Tensor):
         half = (high - low) / 2
-        super().__init__(low + half * (torch.tanh(loc) + 1), scale * half, low=low, high=high, tanh_loc=False)
+        self.loc, self.scale = low + half * (torch.tanh(loc) + 1), scale * half
+        self.low, self.high = low.expand_as(self.loc), high.expand_as(self.loc)
+        self._alpha, self._beta = (self.low - self.loc) / self.scale, (self.high - self.loc) / self.scale
+        self._cdf_alpha, self._cdf_beta = _std_normal_cdf(self._alpha), _std_normal_cdf(self._beta)
+        self._mass = (self._cdf_beta - self._cdf_alpha).clamp_min(self.eps)
+        super().__init__(self.loc.shape[:-1], self.loc.shape[-1:], validate_args=False)
+
+    @property
+    def support(self):
+        return D.constraints.independent(D.constraints.interval(self.low, self.high), 1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return torch.minimum(torch.maximum(self.loc, self.low), self.high)
 
     @property
     def deterministic_sample(self) -> torch.Tensor:
-        return self.mode  # DreamerV3 acts on the mode; TorchRL's default here is the truncated mean
+        return self.mode
+
+    def rsample(self, sample_shape: torch.Size = torch.Size()) -> torch.Tensor:
+        shape = self._extended_shape(sample_shape)
+        uniform = torch.rand(shape, dtype=self.loc.dtype, device=self.loc.device)
+        p = (self._cdf_alpha + uniform * self._mass).clamp(self.eps, 1 - self.eps)
+        value = self.loc + self.scale * math.sqrt(2) * torch.erfinv(2 * p - 1)
+        return torch.minimum(torch.maximum(value, self.low), self.high)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        z = (value - self.loc) / self.scale
+        per_dim = -0.5 * z**2 - 0.5 * math.log(2 * math.pi) - self.scale.log() - self._mass.log()
+        outside = (value < self.low) | (value > self.high)
+        return per_dim.masked_fill(outside, -math.inf).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        pdf_alpha, pdf_beta = _std_normal_pdf(self._alpha), _std_normal_pdf(self._beta)
+        per_dim = (0.5 * math.log(2 * math.pi * math.e) + self.scale.log() + self._mass.log()
+                   + (self._alpha * pdf_alpha - self._beta * pdf_beta) / (2 * self._mass))
+        return per_dim.sum(-1)
+
+
+def _std_normal_cdf(x: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (1 + torch.erf(x / math.sqrt(2)))
+
+
+def _std_normal_pdf(x: torch.Tensor) -> torch.Tensor:
+    return torch.exp(-0.5 * x**2) / math.sqrt(2 * math.pi)
 
 
 #: ``algo.policy_dist``: the actor's distribution over its net's (pre-tanh ``loc``, ``scale``).
@@ -298,10 +349,11 @@ def build_actor(
     sizes: WorldModelSizes, action_spec: Bounded, *, depth: int, num_cells: int, min_std: float = 0.1,
     max_std: float = 1.0, dist: str = "tanh_normal",
 ) -> ProbabilisticTensorDictSequential:
-    """``[state, belief] -> action`` in the spec's box (``TanhNormal(low, high)``), with ``action_log_prob``.
+    """``[state, belief] -> action`` in the spec's box, with ``action_log_prob``: ``dist`` names the distribution
+    (:data:`POLICY_DISTRIBUTIONS`) over the net's pre-tanh ``loc`` and unit-box ``scale``.
 
-    The tanh squashing is mapped affinely onto the spec's ``low``/``high`` (the LIDAR env: ``[0, 1] x [-1, 1]``,
-    so the linear velocity can never be negative); the deterministic action is ``tanh(loc)`` mapped the same way.
+    ``tanh`` is mapped affinely onto the spec's ``low``/``high`` (the LIDAR env: ``[0, 1] x [-1, 1]``, so the
+    linear velocity can never be negative); the deterministic action is ``tanh(loc)`` mapped the same way.
     """
     low, high = action_spec.space.low, action_spec.space.high
     if low.ndim != 1:

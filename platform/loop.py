@@ -46,6 +46,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, RewardSum, StepCounter, TransformedEnv
@@ -103,8 +104,11 @@ EVAL_SEED_OFFSET = 1_000_003
 
 
 def _invocation() -> str:
-    """The command line that started this process, as a user would type it again (``python -m <module> ...`` for a
-    module run, the script's name otherwise)."""
+    """The command that makes this run again, as a user would type it: under Hydra, ``tb3nav-train`` with this job's
+    own overrides (a sweep's job is launched by joblib or submitit with their own command lines); otherwise the
+    command line that started this process (``python -m <module> ...`` for a module run, the script's name)."""
+    if HydraConfig.initialized():
+        return shlex.join(["tb3nav-train", *HydraConfig.get().overrides.task])
     if not sys.argv:
         return ""
     main = sys.modules.get("__main__")

@@ -200,7 +200,9 @@ def report(cfg: DictConfig) -> list[Cell]:
     options: ReportConfig = OmegaConf.to_object(cfg)
     cells = write_report(**vars(options))
     for run in options.runs:
-        publish_best_policy(run, results_folder(run, options.results_root))
+        folder = results_folder(run, options.results_root)
+        publish_best_policy(run, folder)
+        (folder / ACTION_PROBE).unlink(missing_ok=True)  # of the policy this export replaced: probed again below
     probe_missing_actions(cells)
     if options.readme:
         _write_comparison(Path(options.readme), cells)

@@ -16,6 +16,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+from torchrl.modules import TruncatedNormal
 from torchrl.modules.distributions.utils import has_analytic_entropy
 
 from tb3nav.modules.dreamer import STORED_KEYS, DreamerV3, DreamerV3Config, build_dreamerv3, coerce_config
@@ -324,6 +325,11 @@ def test_trunc_normal_stays_in_the_box_with_an_entropy_floor_and_acts_on_its_mod
     centre = 2 * (0.5 * math.log(2 * math.pi * math.e * 0.1**2)) + math.log(0.5)
     assert abs(float(entropy[0]) - centre) < 1e-3 and float(entropy[1]) >= centre - 2 * math.log(2) - 1e-3
     assert torch.allclose(-dist.log_prob(sample).detach().mean(0), entropy, atol=0.05)
+    # the closed forms are TorchRL's truncated normal's, on the same box-mapped location and scale
+    reference = TruncatedNormal(dist.loc, dist.scale, low=low, high=high)
+    inside = sample[:50].detach()
+    assert torch.allclose(dist.log_prob(inside), reference.log_prob(inside), rtol=1e-4, atol=1e-4)
+    assert torch.allclose(entropy, reference.entropy().detach(), rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("use_reinforce", [True, False])
@@ -485,7 +491,9 @@ def test_yaml_presets_compose_and_inherit():
         with pytest.raises(Exception, match="deter"):  # the schema types every field
             compose(config_name="dreamerv3_small", overrides=["deter=wide"])
     study_cfg, small_cfg = coerce_config(study), coerce_config(small)
-    assert study_cfg == DreamerV3Config(presets=study_cfg.presets)  # the YAML repeats the schema's defaults
+    # the YAML holds the schema's defaults but for DreamerV3's actor (the schema keeps the one older runs load with)
+    assert study_cfg == DreamerV3Config(presets=study_cfg.presets, policy_dist="trunc_normal")
+    assert small_cfg.policy_dist == "trunc_normal" and DreamerV3Config().policy_dist == "tanh_normal"
     assert (study_cfg.deter, study_cfg.stoch, study_cfg.classes, study_cfg.encoder_units) == (256, 16, 16, 512)
     replay = (study_cfg.batch_size, study_cfg.seq_len, study_cfg.train_ratio, study_cfg.prefill_steps)
     assert replay == (16, 64, 512, 500)

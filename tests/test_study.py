@@ -69,8 +69,8 @@ def test_hydra_deletion_leaves_one_grid_of_the_full_study():
     options = _study_config("full", "~grids.model_free", "~grids.dreamerv3_beams10", "~grids.dreamerv3_beams360_s1")
     assert list(options.grids) == ["dreamerv3_beams360_long"]
     runs = _runs(options)
-    assert [(r["stage"], r["seed"]) for r in runs] == [(3, 1), (3, 2), (3, 0), (2, 1), (2, 2), (2, 0)] + [
-        (stage, seed) for seed in (1, 2, 0) for stage in (4, 5, 6)]
+    assert [(r["stage"], r["seed"]) for r in runs] == [(stage, seed) for seed in (0, 1, 2) for stage in (4, 5, 6)] \
+        + [(3, 0), (3, 1), (3, 2), (2, 0), (2, 1), (2, 2)]  # the chains first: the two workers end together
     assert {(r["row"], r["beams"], r["budget"]) for r in runs} == {("DreamerV3", 360, 100_000)}
 
 

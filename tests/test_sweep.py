@@ -3,6 +3,7 @@ and through submitit's local executor, every run in its own directory; a sweep r
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -35,6 +36,10 @@ def test_debug_sweep_runs_every_job_in_its_own_directory(tmp_path, launcher):
         run_dir = tmp_path / "td3" / f"stage1-beams10-seed{seed}"
         assert (run_dir / "eval.json").is_file(), f"{run_dir} has no final evaluation"
         assert read_jsonl(run_dir / "metrics.jsonl")[-1]["train/env_steps"] >= 64
+        # the command that makes this run again: the job's own overrides, not the launcher's worker command line
+        command = json.loads((run_dir / "eval.json").read_text())["command"].split()
+        assert command[0] == "tb3nav-train" and f"seed={seed}" in command and "algo=td3" in command, command
+        assert not any("," in arg or "hydra/launcher" in arg for arg in command), command
 
 
 def test_sweep_again_skips_finished_runs(tmp_path):

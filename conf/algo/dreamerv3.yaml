@@ -1,9 +1,15 @@
-# DreamerV3 with an MLP (VAE-style) LIDAR encoder, the study's preset: every value is the schema's default
-# (tb3nav.modules.dreamer.DreamerV3Config), plus a `debug` preset that shrinks everything for CI. Evaluation every 5,000 env
-# steps on 100 episodes with the policy's mode is an *experiment* setting (conf/experiment/), not an algorithm field.
+# DreamerV3 with an MLP (VAE-style) LIDAR encoder, the study's preset: every value but the actor's distribution is
+# the schema's default (tb3nav.modules.dreamer.DreamerV3Config), plus a `debug` preset that shrinks everything for
+# CI. Evaluation every 5,000 env steps on 100 episodes with the policy's mode is an *experiment* setting
+# (conf/experiment/), not an algorithm field.
 defaults:
   - dreamerv3_schema
   - _self_
+
+# DreamerV3's continuous actor (danijar/dreamerv3 nets.py, Dist): a normal around tanh(mean), here truncated to the
+# action box. The schema's default, tanh_normal, squashes the sample instead (its entropy has no floor: an actor
+# that saturates stops exploring, docs/training.md) and is what runs made before this field still load with.
+policy_dist: trunc_normal
 
 presets:
   debug:  # a world model and a replay small enough for a whole CI run in seconds (train.algo_preset=debug)

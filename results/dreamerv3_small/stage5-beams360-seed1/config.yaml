@@ -110,7 +110,7 @@ logger:
   log_every: 1000
   progress_bar: false
 train:
-  total_env_steps: 30000
+  total_env_steps: 100000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100

@@ -19,7 +19,8 @@ benchmarks:
     title: Learner speed
     command: make bench-learner
     columns: [algo, preset, beams, device, threads, s_per_update, updates_per_s, replayed_transitions_per_s,
-              trainable_parameters, load_average_1min, timestamp]
+              flops_per_update, roofline_ratio, sb3_updates_per_s, vs_sb3, trainable_parameters, load_average_1min,
+              timestamp]
   - file: backend_agreement.json
     title: Tensor against PyBullet LIDAR (360 beams, random free poses, noise off)
     command: make agreement

@@ -31,6 +31,7 @@ from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
 from tb3nav.recipes.best_policy import publish_best_policy, results_folder
 from tb3nav.recipes.probe_actions import probe_actions
+from tb3nav.recipes.published_exports import PUBLISHED, publish_exports
 
 
 @dataclass
@@ -49,6 +50,8 @@ class ReportConfig:
         resamples: bootstrap resamples per interval.
         bootstrap_seed: seed of the bootstrap's generator.
         benchmarks: the benchmark files of ``benchmarks.md``.
+        published_exports: results folders (under ``results_root``) whose ONNX / TorchScript export and its
+            evaluation are kept of their present policy (:mod:`tb3nav.recipes.published_exports`).
     """
 
     runs: list[str] = field(default_factory=list)
@@ -62,6 +65,7 @@ class ReportConfig:
     resamples: int = 10_000
     bootstrap_seed: int = 0
     benchmarks: list[BenchmarkTable] = field(default_factory=list)
+    published_exports: list[str] = field(default_factory=lambda: list(PUBLISHED))
 
 
 ConfigStore.instance().store(name="report_schema", node=ReportConfig)
@@ -195,15 +199,17 @@ def _write_comparison(readme: Path, cells: Sequence[Cell]) -> None:
 
 def report(cfg: DictConfig) -> list[Cell]:
     """Export ``cfg.runs`` (with their best evaluation's policy where it beats the final one), then write every
-    table, figure and page, the action probes that are missing (and, where the README has the comparison region,
-    its paragraphs); returns the cells."""
+    table, figure and page, the action probes that are missing, the published exports that are not of their
+    folder's policy (and, where the README has the comparison region, its paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
-    cells = write_report(**vars(options))
+    published = options.published_exports
+    cells = write_report(**{k: v for k, v in vars(options).items() if k != "published_exports"})
     for run in options.runs:
         folder = results_folder(run, options.results_root)
         publish_best_policy(run, folder)
         (folder / ACTION_PROBE).unlink(missing_ok=True)  # of the policy this export replaced: probed again below
     probe_missing_actions(cells)
+    publish_exports(options.results_root, published)
     if options.readme:
         _write_comparison(Path(options.readme), cells)
     return cells

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -285,3 +286,22 @@ def test_the_ros2_node_of_the_deploy_page_is_the_snippet_and_imports_what_tb3nav
     assert len(ours) == 3
     for module, name in ours:
         assert hasattr(importlib.import_module(module), name), (module, name)
+
+
+def test_published_exports_follow_their_folders_policy(runs, exported, tmp_path):  # exported: the policy.pt files
+    """A published folder is exported and its ONNX file evaluated once; a new policy.pt (the cell trained again)
+    exports it again, and a folder without a policy is skipped."""
+    from tb3nav.recipes.published_exports import export_is_current, publish_exports
+
+    folder = tmp_path / "td3" / "cell"
+    folder.mkdir(parents=True)
+    shutil.copy(runs["td3"] / POLICY_NAME, folder / POLICY_NAME)
+    assert publish_exports(tmp_path, ["td3/cell", "sac/none"], episodes=3) == [folder]
+    manifest = json.loads((folder / "exported" / "policy.json").read_text())
+    assert manifest["source"]["sha256"] == file_sha256(folder / POLICY_NAME) and export_is_current(folder)
+    assert json.loads((folder / "exported" / "evaluate_policy.json").read_text())["episodes"] == 3
+    assert {p.name for p in (folder / "exported").iterdir()} >= {"policy.onnx", "policy.ts", "policy.json"}
+    assert publish_exports(tmp_path, ["td3/cell"], episodes=3) == []  # current: nothing to do
+    shutil.copy(runs["ddpg"] / POLICY_NAME, folder / POLICY_NAME)  # another policy in the same folder
+    assert not export_is_current(folder)
+    assert publish_exports(tmp_path, ["td3/cell"], episodes=3) == [folder] and export_is_current(folder)

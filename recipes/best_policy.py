@@ -20,20 +20,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from tb3nav.platform.policy import save_policy
 
-__all__ = ["BEST_POLICY", "BEST_EVAL", "best_evaluation", "results_folder", "publish_best_policy"]
+__all__ = ["BEST_POLICY", "BEST_EVAL", "best_evaluation", "publish_best_policy", "write_best_policy"]
 
 BEST_POLICY, BEST_EVAL = "best_policy.pt", "best_eval.json"
-
-
-def results_folder(run_dir: str | Path, results_root: str | Path) -> Path:
-    """``<results_root>/<algo>/stage<k>-beams<b>-seed<s>``: where ``export_run`` copies ``run_dir``."""
-    config = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
-    name = f"stage{config['env']['stage']}-beams{config['env']['beams']}-seed{config['seed']}"
-    return Path(results_root) / config["algo"]["name"] / name
 
 
 def best_evaluation(run_dir: str | Path) -> dict[str, Any] | None:

@@ -25,11 +25,11 @@ from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.checkpoint import CheckpointError
 from tb3nav.platform.policy import POLICY_NAME
-from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig
-from tb3nav.platform.study_pages import rewrite_region
+from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig, export_run
+from tb3nav.platform.study_pages import check_readme, rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
-from tb3nav.recipes.best_policy import publish_best_policy, results_folder
+from tb3nav.recipes.best_policy import publish_best_policy
 from tb3nav.recipes.probe_actions import probe_actions
 from tb3nav.recipes.published_exports import PUBLISHED, publish_exports
 
@@ -202,14 +202,16 @@ def report(cfg: DictConfig) -> list[Cell]:
     table, figure and page, the action probes that are missing, the published exports that are not of their
     folder's policy (and, where the README has the comparison region, its paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
-    published = options.published_exports
-    cells = write_report(**{k: v for k, v in vars(options).items() if k != "published_exports"})
+    if options.readme:
+        check_readme(Path(options.readme))  # before anything is written
     for run in options.runs:
-        folder = results_folder(run, options.results_root)
+        folder = export_run(run, options.results_root)
+        print(f"exported {run} -> {folder}")
         publish_best_policy(run, folder)
         (folder / ACTION_PROBE).unlink(missing_ok=True)  # of the policy this export replaced: probed again below
+    cells = write_report(**{k: v for k, v in vars(options).items() if k not in ("runs", "published_exports")})
     probe_missing_actions(cells)
-    publish_exports(options.results_root, published)
+    publish_exports(options.results_root, options.published_exports)
     if options.readme:
         _write_comparison(Path(options.readme), cells)
     return cells

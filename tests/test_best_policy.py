@@ -17,7 +17,6 @@ from tb3nav.recipes.best_policy import (
     BEST_POLICY,
     best_evaluation,
     publish_best_policy,
-    results_folder,
     write_best_policy,
 )
 
@@ -31,9 +30,7 @@ def finished_run(tmp_path_factory) -> tuple[Path, Path]:
     run_dir = root / "run"
     train(compose_config(debug_overrides(run_dir, "seed=3", "train.eval_every=128", "train.eval_num_robots=3",
                                          "train.eval_episodes=7"), algo=LINEAR_STEERING_CFG))
-    out = export_run(run_dir, root / "results")
-    assert out == results_folder(run_dir, root / "results")
-    return run_dir, out
+    return run_dir, export_run(run_dir, root / "results")
 
 
 def test_the_best_policy_reproduces_the_best_evaluation(finished_run):

@@ -6,7 +6,8 @@
 Rolls the policy's deterministic mode (``Algorithm.eval_policy``, what ``eval.json`` measured) out in a fresh env of
 its run and prints, as JSON, per action dimension (the TurtleBot's ``[v, w]``: index 0 linear, 1 angular) its
 bounds from the env's action spec, mean, standard deviation, minimum, maximum and the share of steps within
-``tolerance`` of each bound, plus the share of steps with every dimension on a bound. A deterministic actor whose
+``tolerance`` of each bound, plus the share of steps with every dimension on a bound, and the policy file's sha256
+(which policy the probe describes). A deterministic actor whose
 tanh output has saturated acts as a constant: a standard deviation near 0 with ``v`` on its lower bound is a robot
 that turns on the spot until every episode times out. Written to ``actions_<file stem>.json`` next to the policy
 file (``out=...`` to change).
@@ -27,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from tb3nav.platform.cli import check_overrides, user_errors
 from tb3nav.platform.config import as_schema, require, require_int
-from tb3nav.platform.files import atomic_write_text
+from tb3nav.platform.files import atomic_write_text, file_sha256
 from tb3nav.platform.policy import restore_policy
 
 
@@ -94,7 +95,8 @@ def probe_actions(policy: str | Path, *, steps: int = 64, num_robots: int = 8, s
     finally:
         env.close()
     out_path = Path(out) if out is not None else restored.path.parent / f"actions_{restored.path.stem}.json"
-    report = {"policy": str(restored.path), "algo": restored.cfg.algo.name, "env_steps": restored.env_steps,
+    report = {"policy": str(restored.path), "policy_sha256": file_sha256(restored.path),
+              "algo": restored.cfg.algo.name, "env_steps": restored.env_steps,
               "seed": restored.seed, "steps": steps, "num_robots": num_robots, "tolerance": tolerance, **stats}
     atomic_write_text(out_path, json.dumps(report, indent=1) + "\n")
     report["json"] = str(out_path)

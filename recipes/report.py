@@ -24,6 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from tb3nav.platform.cli import check_overrides
 from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.checkpoint import CheckpointError
+from tb3nav.platform.files import file_sha256
 from tb3nav.platform.policy import POLICY_NAME
 from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig, export_run
 from tb3nav.platform.study_pages import check_readme, rewrite_region
@@ -79,7 +80,8 @@ NAMED_DIFFERENCE = 0.10
 #: A run is still rising at its budget when its final evaluation is its best, under 100 %, and this much above the
 #: one before.
 RISING = 0.05
-#: A results folder's action probe (``tb3nav-probe-actions`` on its policy), made by the report where missing.
+#: A results folder's action probe (``tb3nav-probe-actions`` on its policy), made by the report where missing or of
+#: another policy.
 ACTION_PROBE = "actions_policy.json"
 #: A policy is saturated when at least this share of its probed steps has every action on a bound (a constant or
 #: bang-bang actor); SAC's and DreamerV3's stochastic policies and the 10-beam model-free ones stay far below it.
@@ -107,7 +109,7 @@ def still_rising(cell: Cell) -> bool:
 
 def probe_missing_actions(cells: Sequence[Cell]) -> None:
     """Write the action probe of every results folder that has a policy and no probe of it yet. A stale policy today's
-    code cannot rebuild is named on stderr and left unprobed."""
+    code cannot rebuild is named on stderr and left unprobed (an older probe beside it no longer counts)."""
     for folder in sorted({Path(f) for c in cells for f in c.folders}):
         if (folder / POLICY_NAME).is_file() and not _probe_is_current(folder):
             try:
@@ -117,22 +119,19 @@ def probe_missing_actions(cells: Sequence[Cell]) -> None:
 
 
 def _probe_is_current(folder: Path) -> bool:
-    """Whether ``folder``'s action probe is of its present policy (made at its ``eval.json``'s env step): a run
-    trained on to a larger budget and exported again brings a new policy, and its old probe no longer applies."""
-    probe, summary = folder / ACTION_PROBE, folder / "eval.json"
-    if not probe.is_file():
-        return False
-    if not summary.is_file():
-        return True
-    return json.loads(probe.read_text()).get("env_steps") == json.loads(summary.read_text()).get("env_steps")
+    """Whether ``folder``'s action probe is of its present policy (the sha256 it names): a run exported again, trained
+    on to a larger budget or made again by newer code, brings a new policy that its old probe no longer describes."""
+    probe, policy = folder / ACTION_PROBE, folder / POLICY_NAME
+    return (probe.is_file() and policy.is_file()
+            and json.loads(probe.read_text()).get("policy_sha256") == file_sha256(policy))
 
 
 def saturated(cell: Cell) -> bool:
-    """Whether the action probe of any seed of ``cell`` found every action on a bound at :data:`SATURATED` of the
-    steps or more."""
+    """Whether the current action probe of any seed of ``cell`` found every action on a bound at :data:`SATURATED` of
+    the steps or more."""
     for folder in cell.folders:
         path = Path(folder) / ACTION_PROBE
-        if path.is_file() and json.loads(path.read_text())["share_all_on_bounds"] >= SATURATED:
+        if _probe_is_current(Path(folder)) and json.loads(path.read_text())["share_all_on_bounds"] >= SATURATED:
             return True
     return False
 
@@ -208,7 +207,6 @@ def report(cfg: DictConfig) -> list[Cell]:
         folder = export_run(run, options.results_root)
         print(f"exported {run} -> {folder}")
         publish_best_policy(run, folder)
-        (folder / ACTION_PROBE).unlink(missing_ok=True)  # of the policy this export replaced: probed again below
     cells = write_report(**{k: v for k, v in vars(options).items() if k not in ("runs", "published_exports")})
     probe_missing_actions(cells)
     publish_exports(options.results_root, options.published_exports)

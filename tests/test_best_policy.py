@@ -81,20 +81,3 @@ def test_the_best_evaluation_is_the_first_of_the_highest(tmp_path):
     best = best_evaluation(tmp_path)
     assert best == {"env_steps": 200, "success_rate": 0.7}
     assert best_evaluation(tmp_path / "none") is None
-
-
-def test_the_report_drops_the_action_probe_of_every_folder_it_exports(finished_run):
-    # A run exported again (e.g. the same cell trained again by newer code, at the same env steps) brings a new
-    # policy: the folder's old probe no longer describes it, and the report probes a study cell's folder again.
-    from hydra import compose, initialize_config_module
-
-    import tb3nav.recipes.report as report_recipe
-
-    run_dir, out = finished_run
-    steps = json.loads((out / "eval.json").read_text())["env_steps"]
-    (out / report_recipe.ACTION_PROBE).write_text(json.dumps({"env_steps": steps, "share_all_on_bounds": 0.0}))
-    with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
-        cfg = compose(config_name="report", overrides=[
-            f"results_root={out.parents[1]}", "docs_dir=null", "readme=null", "resamples=100", f"runs=[{run_dir}]"])
-    report_recipe.report(cfg)
-    assert not (out / report_recipe.ACTION_PROBE).exists()

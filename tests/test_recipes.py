@@ -18,6 +18,7 @@ import yaml
 
 from conftest import LINEAR_STEERING_CFG, ROOT, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
+from tb3nav.platform.files import file_sha256
 from tb3nav.platform.policy import evaluate_checkpoint
 from tb3nav.platform.metrics import read_jsonl
 
@@ -183,6 +184,7 @@ def test_probe_actions_cli_reports_the_policy_actions_and_refuses_bad_input(tmp_
                 f"out={tmp_path / 'actions.json'}"])
     report = json.loads(out.stdout[out.stdout.index("{"):])
     assert report["samples"] == 12 and report["algo"] == "td3" and len(report["dims"]) == 2
+    assert report["policy_sha256"] == file_sha256(report["policy"])  # which policy it describes
     assert [(d["low"], d["high"]) for d in report["dims"]] == [(0.0, 1.0), (-1.0, 1.0)]
     assert all(d["low"] <= d["min"] <= d["mean"] <= d["max"] <= d["high"] for d in report["dims"])
     assert json.loads((tmp_path / "actions.json").read_text())["dims"] == report["dims"]

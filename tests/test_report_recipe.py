@@ -11,6 +11,7 @@ from hydra import compose, initialize_config_module
 
 from test_platform_report import write_run
 from tb3nav.platform.benchmark_page import BenchmarkTable, records_markdown
+from tb3nav.platform.files import file_sha256
 from tb3nav.platform.study_pages import README_END, README_START, rewrite_region
 from tb3nav.recipes.report import ACTION_PROBE, COMPARISON_END, COMPARISON_START, comparison_paragraphs, report
 
@@ -65,8 +66,10 @@ def test_the_comparison_paragraphs_name_each_row_against_the_study(tmp_path):
     write_run(tmp_path / "results", "td3", 5, 10, 0, [(5000, 0.9), (10000, 0.88)])  # the study: 93 %
     # S5's action probe found every action on a bound at most steps; S4's, at fewer than half
     for stage, share in ((4, 0.4), (5, 0.6)):
-        probe = tmp_path / "results" / "td3" / f"stage{stage}-beams10-seed0" / ACTION_PROBE
-        probe.write_text(json.dumps({"share_all_on_bounds": share}))
+        folder = tmp_path / "results" / "td3" / f"stage{stage}-beams10-seed0"
+        (folder / "policy.pt").write_bytes(f"td3 s{stage}".encode())
+        (folder / ACTION_PROBE).write_text(json.dumps({"share_all_on_bounds": share,
+                                                       "policy_sha256": file_sha256(folder / "policy.pt")}))
     cells = report(report_config(tmp_path))
     text = comparison_paragraphs(cells)
     ten, three_sixty = text.split("\n\n")
@@ -105,21 +108,24 @@ def test_benchmark_pages_tolerate_missing_and_other_shapes(tmp_path, content, ex
                                                              columns=["n", "rate", "d.rate"]))
 
 
-def test_the_action_probe_is_redone_when_a_longer_run_replaced_the_policy(tmp_path, monkeypatch):
-    # A run trained on to a larger budget and exported again brings a new policy.pt; the probe of the old one goes.
+def test_the_action_probe_is_redone_when_the_policy_is_another(tmp_path, monkeypatch):
+    # A run exported again (trained on to a larger budget, or the same cell made again by newer code at the same env
+    # steps) brings a new policy.pt; a probe names the sha256 of the policy it rolled out, so the old one goes.
     import tb3nav.recipes.report as report_recipe
 
     probed = []
     monkeypatch.setattr(report_recipe, "probe_actions", lambda policy, out: probed.append(Path(out).parent.name))
     folders = {}
-    for name, probe_steps in (("current", 100032), ("older", 30016), ("none", None)):
+    for name, probed_policy in (("current", b"policy"), ("replaced", b"the policy before"), ("none", None)):
         folder = folders[name] = tmp_path / name
         folder.mkdir()
-        (folder / "policy.pt").write_bytes(b"")
-        (folder / "eval.json").write_text(json.dumps({"env_steps": 100032}))
-        if probe_steps is not None:
-            (folder / ACTION_PROBE).write_text(json.dumps({"env_steps": probe_steps}))
+        (folder / "policy.pt").write_bytes(probed_policy or b"")
+        if probed_policy is not None:
+            (folder / ACTION_PROBE).write_text(json.dumps({"policy_sha256": file_sha256(folder / "policy.pt"),
+                                                           "share_all_on_bounds": 1.0}))
+        (folder / "policy.pt").write_bytes(b"policy")
 
-    cell = SimpleNamespace(folders=[str(f) for f in folders.values()])
-    report_recipe.probe_missing_actions([cell])
-    assert sorted(probed) == ["none", "older"]
+    cell = SimpleNamespace(folders=[str(folders["replaced"])])
+    assert not report_recipe.saturated(cell)  # a probe of another policy does not count
+    report_recipe.probe_missing_actions([SimpleNamespace(folders=[str(f) for f in folders.values()])])
+    assert sorted(probed) == ["none", "replaced"]

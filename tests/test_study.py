@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from conftest import compose_config
 from tb3nav.platform.curriculum import curriculum_links
+from tb3nav.platform.files import file_sha256
 from tb3nav.recipes.report import ACTION_PROBE
 from tb3nav.recipes.study import StudyRunConfig, finished_runs, run_study
 
@@ -108,6 +109,7 @@ def test_the_study_path_trains_a_chain_through_joblib_then_exports_and_reports(t
     assert (results / "stage5-beams10-seed0" / "policy.pt").is_file()
     probe = json.loads((results / "stage5-beams10-seed0" / ACTION_PROBE).read_text())  # the report probed its policy
     assert probe["algo"] == "td3" and probe["samples"] == 64 * 8
+    assert probe["policy_sha256"] == file_sha256(results / "stage5-beams10-seed0" / "policy.pt")
     cells = json.loads((tmp_path / "results" / "study" / "table.json").read_text())
     filled = {(c["algo"], c["stage"]) for c in cells if c["seeds"]}
     assert filled == {("TD3", 4), ("TD3", 5)}

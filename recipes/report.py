@@ -31,6 +31,7 @@ from tb3nav.platform.study_pages import check_readme, rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
 from tb3nav.recipes.best_policy import publish_best_policy
+from tb3nav.recipes.fresh_eval import FRESH_EVAL, fresh_evaluation, fresh_success
 from tb3nav.recipes.probe_actions import probe_actions
 from tb3nav.recipes.published_exports import PUBLISHED, publish_exports
 
@@ -118,6 +119,23 @@ def probe_missing_actions(cells: Sequence[Cell]) -> None:
                 print(f"action probe skipped: {error}", file=sys.stderr)
 
 
+def evaluate_missing_fresh(cells: Sequence[Cell]) -> None:
+    """Write the fresh evaluation (:mod:`tb3nav.recipes.fresh_eval`) of every folder of a best-of cell that has none
+    of its present picked policy. A stale policy today's code cannot rebuild is named on stderr and left out."""
+    for folder in sorted({Path(f) for c in cells if c.study_rule == "best" for f in c.folders}):
+        if (folder / POLICY_NAME).is_file() and fresh_success(folder) is None:
+            try:
+                fresh_evaluation(folder)
+            except CheckpointError as error:
+                print(f"fresh evaluation skipped: {error}", file=sys.stderr)
+
+
+def _fresh_mean(cell: Cell) -> float | None:
+    """The mean over ``cell``'s seeds of their picked policies' fresh success, where every seed has one."""
+    rates = [fresh_success(folder) for folder in cell.folders]
+    return sum(rates) / len(rates) if rates and None not in rates else None
+
+
 def _probe_is_current(folder: Path) -> bool:
     """Whether ``folder``'s action probe is of its present policy (the sha256 it names): a run exported again, trained
     on to a larger budget or made again by newer code, brings a new policy that its old probe no longer describes."""
@@ -164,6 +182,13 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     if intervals:
         inside = sum(lo <= c.study_success <= hi for c, lo, hi in intervals)
         named.append(f"the study's figure inside our 95 % interval on {inside} of {len(intervals)}")
+    fresh = {c.stage: _fresh_mean(c) for c in covered if rule == "best"}
+    fresh = {stage: rate for stage, rate in fresh.items() if rate is not None}
+    if fresh:
+        stages = ", ".join(f"S{stage} {100 * rate:.0f}" for stage, rate in fresh.items())
+        named.append(f"the picked policies on fresh episodes ({FRESH_EVAL}.json): "
+                     f"{100 * sum(fresh.values()) / len(fresh):.0f} % over {len(fresh)} stage{'s' if len(fresh) > 1 else ''} "
+                     f"({stages})")
     rising = [f"S{c.stage}" for c in covered if still_rising(c)]
     if rising:
         named.append(f"still rising at the budget on {', '.join(rising)}")
@@ -198,8 +223,9 @@ def _write_comparison(readme: Path, cells: Sequence[Cell]) -> None:
 
 def report(cfg: DictConfig) -> list[Cell]:
     """Export ``cfg.runs`` (with their best evaluation's policy where it beats the final one), then write every
-    table, figure and page, the action probes that are missing, the published exports that are not of their
-    folder's policy (and, where the README has the comparison region, its paragraphs); returns the cells."""
+    table, figure and page, the action probes and the best-of cells' fresh evaluations that are missing, the
+    published exports that are not of their folder's policy (and, where the README has the comparison region, its
+    paragraphs); returns the cells."""
     options: ReportConfig = OmegaConf.to_object(cfg)
     if options.readme:
         check_readme(Path(options.readme))  # before anything is written
@@ -209,6 +235,7 @@ def report(cfg: DictConfig) -> list[Cell]:
         publish_best_policy(run, folder)
     cells = write_report(**{k: v for k, v in vars(options).items() if k not in ("runs", "published_exports")})
     probe_missing_actions(cells)
+    evaluate_missing_fresh(cells)
     publish_exports(options.results_root, options.published_exports)
     if options.readme:
         _write_comparison(Path(options.readme), cells)

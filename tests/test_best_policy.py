@@ -81,3 +81,21 @@ def test_the_best_evaluation_is_the_first_of_the_highest(tmp_path):
     best = best_evaluation(tmp_path)
     assert best == {"env_steps": 200, "success_rate": 0.7}
     assert best_evaluation(tmp_path / "none") is None
+
+
+def test_the_fresh_evaluation_plays_other_episodes_of_the_picked_policy(finished_run):
+    from tb3nav.platform.loop import EVAL_SEED_OFFSET
+    from tb3nav.recipes.fresh_eval import FRESH_EVAL, FRESH_SEED_OFFSET, fresh_evaluation, fresh_success, picked_policy
+
+    run_dir, out = finished_run
+    (out / BEST_POLICY).unlink(missing_ok=True)
+    assert picked_policy(out) == out / "policy.pt" and fresh_success(out) is None
+    summary = fresh_evaluation(out, episodes=7)
+    record = json.loads((out / f"{FRESH_EVAL}.json").read_text())
+    assert record["seed"] == summary["seed"] == 3 + FRESH_SEED_OFFSET != 3 + EVAL_SEED_OFFSET
+    assert record["checkpoint"] == "policy.pt" and record["episodes"] == 7
+    assert fresh_success(out) == record["success_rate"]
+    periodic = json.loads((run_dir / "eval.json").read_text())["per_episode"]
+    assert [e["end_step"] for e in record["per_episode"]] != [e["end_step"] for e in periodic]  # other episodes
+    write_best_policy(run_dir, out, best_evaluation(run_dir))  # now the best evaluation's policy is the picked one
+    assert picked_policy(out) == out / BEST_POLICY and fresh_success(out) is None

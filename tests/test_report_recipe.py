@@ -129,3 +129,40 @@ def test_the_action_probe_is_redone_when_the_policy_is_another(tmp_path, monkeyp
     assert not report_recipe.saturated(cell)  # a probe of another policy does not count
     report_recipe.probe_missing_actions([SimpleNamespace(folders=[str(f) for f in folders.values()])])
     assert sorted(probed) == ["none", "replaced"]
+
+def test_a_best_of_row_gives_its_picked_policies_on_fresh_episodes(tmp_path, monkeypatch):
+    # The DreamerV3 row (the study's best-of rule) names the mean of fresh_eval.json beside the best-of figure; the
+    # report writes the missing ones of best-of cells only, and a fresh evaluation of a replaced policy goes.
+    import tb3nav.recipes.report as report_recipe
+    from tb3nav.recipes.fresh_eval import FRESH_EVAL
+
+    (tmp_path / "README.md").write_text(README + f"\n{COMPARISON_START}\n{COMPARISON_END}\n")
+    folders = [write_run(tmp_path / "results", "dreamerv3_small", 2, 360, seed, [(5000, 0.9), (10000, 0.8)])
+               for seed in range(2)]
+    model_free = write_run(tmp_path / "results", "td3", 2, 360, 0, [(5000, 0.2)])
+    for folder in (*folders, model_free):
+        (folder / "policy.pt").write_bytes(folder.name.encode())
+    (folders[0] / "best_policy.pt").write_bytes(b"the best evaluation's policy")  # picked over policy.pt
+
+    evaluated = []
+
+    def fake_fresh(folder, episodes=100):
+        picked = folder / ("best_policy.pt" if (folder / "best_policy.pt").is_file() else "policy.pt")
+        rate = {0: 0.7, 1: 0.6}[int(folder.name[-1])]
+        (folder / f"{FRESH_EVAL}.json").write_text(json.dumps(
+            {"success_rate": rate, "checkpoint": picked.name, "policy_sha256": file_sha256(picked)}))
+        evaluated.append(folder.name)
+
+    monkeypatch.setattr(report_recipe, "fresh_evaluation", fake_fresh)
+    cfg = report_config(tmp_path)
+    report(cfg)
+    assert evaluated == ["stage2-beams360-seed0", "stage2-beams360-seed1"]  # not TD3's (the final-rule row)
+    readme = (tmp_path / "README.md").read_text()
+    assert ("DreamerV3 (best evaluation, 2 seeds): 90 % against the study's 100 % over 1 of 6 stages; below it on S2 "
+            "(90 vs 100); the study's figure inside our 95 % interval on 0 of 1; the picked policies on fresh "
+            f"episodes ({FRESH_EVAL}.json): 65 % over 1 stage (S2 65)") in readme
+    report(cfg)
+    assert len(evaluated) == 2  # both are of their present policies
+    (folders[1] / "policy.pt").write_bytes(b"trained on")
+    report(cfg)
+    assert evaluated[2:] == ["stage2-beams360-seed1"]

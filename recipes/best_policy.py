@@ -21,11 +21,20 @@ from typing import Any
 
 import torch
 
+from tb3nav.platform.metrics import read_jsonl
 from tb3nav.platform.policy import save_policy
 
-__all__ = ["BEST_POLICY", "BEST_EVAL", "best_evaluation", "publish_best_policy", "write_best_policy"]
+__all__ = ["BEST_POLICY", "BEST_EVAL", "best_evaluation", "evaluation_rates", "publish_best_policy",
+           "write_best_policy"]
 
 BEST_POLICY, BEST_EVAL = "best_policy.pt", "best_eval.json"
+
+
+def evaluation_rates(folder: str | Path) -> list[float]:
+    """The success rates of a run or results folder's evaluations, in order (its ``metrics.jsonl`` rows)."""
+    path = Path(folder) / "metrics.jsonl"
+    rows = read_jsonl(path) if path.is_file() else []
+    return [row["eval/success_rate"] for row in rows if "eval/success_rate" in row]
 
 
 def best_evaluation(run_dir: str | Path) -> dict[str, Any] | None:

@@ -30,8 +30,8 @@ from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig, export_run
 from tb3nav.platform.study_pages import check_readme, rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
-from tb3nav.recipes.best_policy import publish_best_policy
-from tb3nav.recipes.fresh_eval import FRESH_EVAL, fresh_evaluation, fresh_success
+from tb3nav.recipes.best_policy import evaluation_rates, publish_best_policy
+from tb3nav.recipes.fresh_eval import FRESH_EVAL, fresh_evaluation, fresh_success, picked_policy
 from tb3nav.recipes.probe_actions import probe_actions
 from tb3nav.recipes.published_exports import PUBLISHED, publish_exports
 
@@ -89,20 +89,11 @@ ACTION_PROBE = "actions_policy.json"
 SATURATED = 0.5
 
 
-def _evaluations(folder: str) -> list[float]:
-    """The success rates of a results folder's evaluations, in order (its ``metrics.jsonl`` rows)."""
-    path = Path(folder) / "metrics.jsonl"
-    if not path.is_file():
-        return []
-    rows = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
-    return [row["eval/success_rate"] for row in rows if "eval/success_rate" in row]
-
-
 def still_rising(cell: Cell) -> bool:
     """Whether any seed of ``cell`` ends on its best evaluation, under 100 % and :data:`RISING` above the one
     before."""
     for folder in cell.folders:
-        rates = _evaluations(folder)
+        rates = evaluation_rates(folder)
         if len(rates) >= 2 and max(rates[:-1]) <= rates[-1] < 1.0 and rates[-1] - rates[-2] >= RISING:
             return True
     return False
@@ -123,7 +114,7 @@ def evaluate_missing_fresh(cells: Sequence[Cell]) -> None:
     """Write the fresh evaluation (:mod:`tb3nav.recipes.fresh_eval`) of every folder of a best-of cell that has none
     of its present picked policy. A stale policy today's code cannot rebuild is named on stderr and left out."""
     for folder in sorted({Path(f) for c in cells if c.study_rule == "best" for f in c.folders}):
-        if (folder / POLICY_NAME).is_file() and fresh_success(folder) is None:
+        if picked_policy(folder) is not None and fresh_success(folder) is None:
             try:
                 fresh_evaluation(folder)
             except CheckpointError as error:

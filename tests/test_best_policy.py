@@ -89,6 +89,9 @@ def test_the_fresh_evaluation_plays_other_episodes_of_the_picked_policy(finished
 
     run_dir, out = finished_run
     (out / BEST_POLICY).unlink(missing_ok=True)
+    exported = (out / "eval.json").read_text()
+    final = json.loads(exported)
+    (out / "eval.json").write_text(json.dumps({**final, "success_rate": 1.0}))  # the final evaluation is the best
     assert picked_policy(out) == out / "policy.pt" and fresh_success(out) is None
     summary = fresh_evaluation(out, episodes=7)
     record = json.loads((out / f"{FRESH_EVAL}.json").read_text())
@@ -97,5 +100,8 @@ def test_the_fresh_evaluation_plays_other_episodes_of_the_picked_policy(finished
     assert fresh_success(out) == record["success_rate"]
     periodic = json.loads((run_dir / "eval.json").read_text())["per_episode"]
     assert [e["end_step"] for e in record["per_episode"]] != [e["end_step"] for e in periodic]  # other episodes
-    write_best_policy(run_dir, out, best_evaluation(run_dir))  # now the best evaluation's policy is the picked one
+    (out / "eval.json").write_text(json.dumps({**final, "success_rate": -1.0}))  # an earlier evaluation is the best
+    assert picked_policy(out) is None and fresh_success(out) is None  # and its networks were not kept
+    write_best_policy(run_dir, out, best_evaluation(run_dir))  # now they are: the picked one
     assert picked_policy(out) == out / BEST_POLICY and fresh_success(out) is None
+    (out / "eval.json").write_text(exported)

@@ -137,10 +137,13 @@ def test_a_best_of_row_gives_its_picked_policies_on_fresh_episodes(tmp_path, mon
     from tb3nav.recipes.fresh_eval import FRESH_EVAL
 
     (tmp_path / "README.md").write_text(README + f"\n{COMPARISON_START}\n{COMPARISON_END}\n")
-    folders = [write_run(tmp_path / "results", "dreamerv3_small", 2, 360, seed, [(5000, 0.9), (10000, 0.8)])
-               for seed in range(2)]
+    curves = [[(5000, 0.9), (10000, 0.8)], [(5000, 0.7), (10000, 0.9)]]
+    folders = [write_run(tmp_path / "results", "dreamerv3_small", 2, 360, seed, curve)
+               for seed, curve in enumerate(curves)]
     model_free = write_run(tmp_path / "results", "td3", 2, 360, 0, [(5000, 0.2)])
-    for folder in (*folders, model_free):
+    # exported before best_policy.pt was: its best evaluation's networks are gone, so nothing is picked
+    legacy = write_run(tmp_path / "results", "dreamerv3_small", 3, 360, 0, [(5000, 0.9), (10000, 0.5)])
+    for folder in (*folders, model_free, legacy):
         (folder / "policy.pt").write_bytes(folder.name.encode())
     (folders[0] / "best_policy.pt").write_bytes(b"the best evaluation's policy")  # picked over policy.pt
 
@@ -158,9 +161,9 @@ def test_a_best_of_row_gives_its_picked_policies_on_fresh_episodes(tmp_path, mon
     report(cfg)
     assert evaluated == ["stage2-beams360-seed0", "stage2-beams360-seed1"]  # not TD3's (the final-rule row)
     readme = (tmp_path / "README.md").read_text()
-    assert ("DreamerV3 (best evaluation, 2 seeds): 90 % against the study's 100 % over 1 of 6 stages; below it on S2 "
-            "(90 vs 100); the study's figure inside our 95 % interval on 0 of 1; the picked policies on fresh "
-            f"episodes ({FRESH_EVAL}.json): 65 % over 1 stage (S2 65)") in readme
+    assert ("the study's figure inside our 95 % interval on 0 of 1; the picked policies on fresh episodes "
+            f"({FRESH_EVAL}.json): 65 % over 1 stage (S2 65)") in readme
+    assert not (legacy / f"{FRESH_EVAL}.json").exists()
     report(cfg)
     assert len(evaluated) == 2  # both are of their present policies
     (folders[1] / "policy.pt").write_bytes(b"trained on")

@@ -7,10 +7,9 @@ Rolls the policy's deterministic mode (``Algorithm.eval_policy``, what ``eval.js
 its run and prints, as JSON, per action dimension (the TurtleBot's ``[v, w]``: index 0 linear, 1 angular) its
 bounds from the env's action spec, mean, standard deviation, minimum, maximum and the share of steps within
 ``tolerance`` of each bound, plus the share of steps with every dimension on a bound, and the policy file's sha256
-(which policy the probe describes). A deterministic actor whose
-tanh output has saturated acts as a constant: a standard deviation near 0 with ``v`` on its lower bound is a robot
-that turns on the spot until every episode times out. Written to ``actions_<file stem>.json`` next to the policy
-file (``out=...`` to change).
+(which policy the probe describes). A deterministic actor whose tanh output has saturated acts as a constant: a
+standard deviation near 0 with ``v`` on its lower bound is a robot that turns on the spot until every episode times
+out. Written to ``actions_<file stem>.json`` next to the policy file (``out=...`` to change).
 """
 
 from __future__ import annotations

@@ -177,9 +177,9 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
     fresh = {stage: rate for stage, rate in fresh.items() if rate is not None}
     if fresh:
         stages = ", ".join(f"S{stage} {100 * rate:.0f}" for stage, rate in fresh.items())
+        plural = "s" if len(fresh) > 1 else ""
         named.append(f"the picked policies on fresh episodes ({FRESH_EVAL}.json): "
-                     f"{100 * sum(fresh.values()) / len(fresh):.0f} % over {len(fresh)} stage{'s' if len(fresh) > 1 else ''} "
-                     f"({stages})")
+                     f"{100 * sum(fresh.values()) / len(fresh):.0f} % over {len(fresh)} stage{plural} ({stages})")
     rising = [f"S{c.stage}" for c in covered if still_rising(c)]
     if rising:
         named.append(f"still rising at the budget on {', '.join(rising)}")

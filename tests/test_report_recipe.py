@@ -134,7 +134,7 @@ def test_a_best_of_row_gives_its_picked_policies_on_fresh_episodes(tmp_path, mon
     # The DreamerV3 row (the study's best-of rule) names the mean of fresh_eval.json beside the best-of figure; the
     # report writes the missing ones of best-of cells only, and a fresh evaluation of a replaced policy goes.
     import tb3nav.recipes.report as report_recipe
-    from tb3nav.recipes.fresh_eval import FRESH_EVAL
+    from tb3nav.recipes.fresh_eval import FRESH_EVAL, picked_policy
 
     (tmp_path / "README.md").write_text(README + f"\n{COMPARISON_START}\n{COMPARISON_END}\n")
     curves = [[(5000, 0.9), (10000, 0.8)], [(5000, 0.7), (10000, 0.9)]]
@@ -150,7 +150,7 @@ def test_a_best_of_row_gives_its_picked_policies_on_fresh_episodes(tmp_path, mon
     evaluated = []
 
     def fake_fresh(folder, episodes=100):
-        picked = folder / ("best_policy.pt" if (folder / "best_policy.pt").is_file() else "policy.pt")
+        picked = picked_policy(folder)
         rate = {0: 0.7, 1: 0.6}[int(folder.name[-1])]
         (folder / f"{FRESH_EVAL}.json").write_text(json.dumps(
             {"success_rate": rate, "checkpoint": picked.name, "policy_sha256": file_sha256(picked)}))

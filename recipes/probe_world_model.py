@@ -86,8 +86,8 @@ def probe(checkpoint: str | Path, *, steps: int = 64, num_robots: int = 16, seed
     env, algo = restored.env, restored.algo
     try:
         if not hasattr(algo, "probe_world_model"):
-            raise CheckpointError(f"checkpoint {checkpoint}: algorithm {restored.cfg.algo.name!r} has no world model to "
-                                  "probe; give a DreamerV3 checkpoint")
+            raise CheckpointError(f"checkpoint {checkpoint}: algorithm {restored.cfg.algo.name!r} has no world model "
+                                  "to probe; give a DreamerV3 checkpoint")
         actor = algo.collect_policy if policy == "collect" else algo.eval_policy
         with torch.no_grad():
             sequences = env.rollout(steps, actor, break_when_any_done=False)

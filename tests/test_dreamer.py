@@ -557,7 +557,8 @@ def test_reco_part_weights_name_unknown_parts_and_bad_weights():
                   action_spec=TinyNavEnv(2).action_spec_unbatched,
                   observation_slices={"lidar": slice(0, 10), "goal": slice(10, 12)})
     for weight in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="algo.reco_part_weights.goal: .* is not allowed; it must be a finite number >= 0"):
+        message = "algo.reco_part_weights.goal: .* is not allowed; it must be a finite number >= 0"
+        with pytest.raises(ValueError, match=message):
             debug_config(reco_part_weights={"goal": weight})
 
 

@@ -35,7 +35,8 @@ def random_actions(n, steps, seed=0):
 
 @pytest.mark.parametrize("stage", known_stages())
 @pytest.mark.parametrize("beams", [10, 360])
-@pytest.mark.parametrize("backend,motion", [("pybullet", "kinematic"), ("pybullet", "dynamic"), ("tensor", "kinematic")])
+@pytest.mark.parametrize("backend,motion",
+                         [("pybullet", "kinematic"), ("pybullet", "dynamic"), ("tensor", "kinematic")])
 def test_check_env_specs(stage, beams, backend, motion):
     env = make(backend, stage=stage, beams=beams, motion=motion, num_robots=2)
     check_env_specs(env, seed=1)

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-MAPPED = {"platform": "tb3nav/platform", "envs": "tb3nav/envs", "modules": "tb3nav/modules", "recipes": "tb3nav/recipes"}
+MAPPED = {"platform": "tb3nav/platform", "envs": "tb3nav/envs", "modules": "tb3nav/modules",
+          "recipes": "tb3nav/recipes"}
 
 
 def test_platform_folder_has_no_init():

@@ -59,7 +59,8 @@ def _cfg(algo: str, tmp_path: Path, *overrides: str):
             "train.eval_every=0", "train.final_eval=false", *overrides])
 
 
-@pytest.mark.parametrize(("algo", "builder", "cls"), [("sac", build_sac, SAC), ("dreamerv3", build_dreamerv3, DreamerV3)])
+@pytest.mark.parametrize(("algo", "builder", "cls"),
+                         [("sac", build_sac, SAC), ("dreamerv3", build_dreamerv3, DreamerV3)])
 def test_builders_and_the_loop_run_on_gymnasium_pendulum(tmp_path, algo, builder, cls):
     cfg = _cfg(algo, tmp_path, "train.total_env_steps=448")
     env = make_env_stack(cfg.env, seed=0, env_factory=pendulum)
@@ -76,7 +77,8 @@ def test_builders_and_the_loop_run_on_gymnasium_pendulum(tmp_path, algo, builder
 def test_the_components_snippet_runs(capsys):
     runpy.run_path(str(SNIPPET), run_name="__main__")
     printed = capsys.readouterr().out
-    assert "latent (8, 16)" in printed and "reconstruction (8, 5, 14)" in printed and "imagined state (8, 16)" in printed
+    assert "latent (8, 16)" in printed and "reconstruction (8, 5, 14)" in printed
+    assert "imagined state (8, 16)" in printed
 
 
 def test_the_readme_plain_ddpg_trains_through_the_loop(tmp_path):

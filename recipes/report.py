@@ -26,7 +26,7 @@ from tb3nav.platform.benchmark_page import BenchmarkTable
 from tb3nav.platform.checkpoint import CheckpointError
 from tb3nav.platform.files import file_sha256
 from tb3nav.platform.policy import POLICY_NAME
-from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig, export_run
+from tb3nav.platform.report import REACH_SUCCESS, Cell, StudyConfig, export_run, mean_or_none
 from tb3nav.platform.study_pages import check_readme, rewrite_region
 from tb3nav.platform.study_report import write_report
 from tb3nav.platform.study_tables import STALE_MARK, _rows, stale_note, study_rule_table
@@ -124,7 +124,7 @@ def evaluate_missing_fresh(cells: Sequence[Cell]) -> None:
 def _fresh_mean(cell: Cell) -> float | None:
     """The mean over ``cell``'s seeds of their picked policies' fresh success, where every seed has one."""
     rates = [fresh_success(folder) for folder in cell.folders]
-    return sum(rates) / len(rates) if rates and None not in rates else None
+    return None if None in rates else mean_or_none(rates)
 
 
 def _probe_is_current(folder: Path) -> bool:
@@ -179,7 +179,7 @@ def _row_sentence(algo: str, row: Sequence[Cell]) -> str:
         stages = ", ".join(f"S{stage} {100 * rate:.0f}" for stage, rate in fresh.items())
         plural = "s" if len(fresh) > 1 else ""
         named.append(f"the picked policies on fresh episodes ({FRESH_EVAL}.json): "
-                     f"{100 * sum(fresh.values()) / len(fresh):.0f} % over {len(fresh)} stage{plural} ({stages})")
+                     f"{100 * mean_or_none(list(fresh.values())):.0f} % over {len(fresh)} stage{plural} ({stages})")
     rising = [f"S{c.stage}" for c in covered if still_rising(c)]
     if rising:
         named.append(f"still rising at the budget on {', '.join(rising)}")

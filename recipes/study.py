@@ -11,12 +11,20 @@ job whose links run in order. Run again, finished runs are skipped and killed on
 ``runs_root`` whose final evaluation is at its budget is exported and reported by
 ``tb3nav-report runs=[...] results_root=<results_root> <report>``. A grid that fails does not stop the others
 or the report; the exit status is then 1.
+
+A chain's link outlives its run directory: the export also copies the final checkpoint (``last.pt``, without the
+replay buffer, which is a file of its own) of every run at a stage that a chain of the grids continues from into
+its results folder, and a study run on a machine whose ``runs_root`` lacks that link gives the run directory back
+from the results folder first (:func:`restore_links`). The loop then finds the link finished, and the next link
+starts from the very checkpoint it would have started from (``eval.json``'s ``init_from.sha256`` tells). A link of
+other code than today's (a stale results folder) is not given back: the chain trains it again.
 """
 
 from __future__ import annotations
 
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -28,9 +36,20 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from tb3nav.platform.cli import check_overrides
-from tb3nav.platform.report import RUN_FOLDER
+from tb3nav.platform.files import file_sha256
+from tb3nav.platform.provenance import SOURCE_REPO
+from tb3nav.platform.report import RUN_FOLDER, stale_reason
 
-__all__ = ["StudyRunConfig", "finished_runs", "run_study", "sweep_command", "report_command"]
+__all__ = ["StudyRunConfig", "chained_stages", "finished_runs", "publish_links", "restore_links", "run_study",
+           "sweep_command", "report_command"]
+
+#: A link's final checkpoint, in its run directory and in its results folder.
+LINK_CHECKPOINT = "last.pt"
+#: What a given-back run directory gets from its results folder: what the loop's "finished" check reads (eval.json,
+#: last.pt), and what the run's own files would show.
+RESTORED_FILES = ("config.yaml", "eval.json", "metrics.jsonl", "eval.csv", LINK_CHECKPOINT)
+#: Marks a run directory given back from a results folder (which it is not exported to again).
+RESTORED_MARK = "restored_from.txt"
 
 
 @dataclass
@@ -62,16 +81,77 @@ def sweep_command(options: StudyRunConfig, grid: str) -> list[str]:
 
 
 def finished_runs(runs_root: str | Path) -> list[Path]:
-    """The run directories under ``runs_root`` whose final ``eval.json`` is at their config's budget."""
+    """The run directories under ``runs_root`` whose final ``eval.json`` is at their config's budget (but those given
+    back by :func:`restore_links`: their results folder is there already)."""
     found = []
     for summary in sorted(Path(runs_root).glob("*/*/eval.json")):
         run_dir = summary.parent
         if not (RUN_FOLDER.fullmatch(run_dir.name) and (run_dir / "config.yaml").is_file()):
             continue
+        if (run_dir / RESTORED_MARK).exists():
+            continue
         budget = yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["total_env_steps"]
         if json.loads(summary.read_text()).get("env_steps", 0) >= budget:
             found.append(run_dir)
     return found
+
+
+def chained_stages(options: StudyRunConfig) -> set[int]:
+    """The stages that a chain of the grids continues from: every link of a ``train.curriculum`` but its last."""
+    stages: set[int] = set()
+    for overrides in options.grids.values():
+        for item in overrides:
+            key, _, value = item.partition("=")
+            if key == "train.curriculum":
+                for chain in yaml.safe_load(f"[{value}]"):  # "[4,5,6],[3]": a sweep over chains
+                    stages.update(int(stage) for stage in chain[:-1])
+    return stages
+
+
+def _results_folder(options: StudyRunConfig, run_dir: Path) -> Path:
+    return Path(options.results_root) / run_dir.parent.name / run_dir.name  # <algo>/stage<k>-beams<b>-seed<s>
+
+
+def publish_links(options: StudyRunConfig, runs: list[Path]) -> list[Path]:
+    """Copy the final checkpoint of each run of ``runs`` at a :func:`chained_stages` stage into its results folder
+    (exported already); returns the files written."""
+    stages, written = chained_stages(options), []
+    for run_dir in runs:
+        source, target = run_dir / LINK_CHECKPOINT, _results_folder(options, run_dir) / LINK_CHECKPOINT
+        exported = (target.parent / "eval.json").is_file()
+        if int(RUN_FOLDER.fullmatch(run_dir.name)["stage"]) not in stages or not (source.is_file() and exported):
+            continue
+        if target.is_file() and file_sha256(target) == file_sha256(source):
+            continue
+        partial = target.with_name(f".{target.name}.partial")
+        shutil.copyfile(source, partial)
+        partial.replace(target)  # whole or absent: a killed copy leaves no last.pt to give back
+        written.append(target)
+    return written
+
+
+def restore_links(options: StudyRunConfig) -> list[Path]:
+    """Give back the run directory of every link whose results folder holds its final checkpoint, where
+    ``runs_root`` lacks it and the folder is not stale (see the module docstring); returns the directories made."""
+    restored = []
+    for checkpoint in sorted(Path(options.results_root).glob(f"*/*/{LINK_CHECKPOINT}")):
+        folder = checkpoint.parent
+        run_dir = Path(options.runs_root) / folder.parent.name / folder.name
+        if run_dir.exists() or not RUN_FOLDER.fullmatch(folder.name):
+            continue
+        summary = json.loads((folder / "eval.json").read_text())
+        if stale_reason(summary.get("code_commit"), summary.get("code_dirty"), SOURCE_REPO):
+            continue
+        partial = run_dir.with_name(f".{run_dir.name}.partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        for name in RESTORED_FILES:
+            if (folder / name).is_file():
+                shutil.copyfile(folder / name, partial / name)
+        (partial / RESTORED_MARK).write_text(f"{folder}\n")
+        partial.rename(run_dir)
+        restored.append(run_dir)
+    return restored
 
 
 def report_command(options: StudyRunConfig, runs: list[Path]) -> list[str]:
@@ -88,11 +168,15 @@ def _run(command: list[str]) -> int:
 
 def run_study(options: StudyRunConfig) -> int:
     """Every grid, then the export and the report (see the module docstring); returns the exit status."""
+    for run_dir in restore_links(options):
+        print(f"{run_dir}: given back from {_results_folder(options, run_dir)} (a finished chain link)", flush=True)
     failed = [grid for grid in options.grids if _run(sweep_command(options, grid)) != 0]
     runs = finished_runs(options.runs_root)
     print(f"{len(runs)} finished runs under {options.runs_root}", flush=True)
     if runs and _run(report_command(options, runs)) != 0:
         failed.append("report")
+    for path in publish_links(options, runs):
+        print(f"{path}: the chain's next link can start from it", flush=True)
     if failed:
         print(f"error: study: {', '.join(failed)} failed; see the output above, then run the same command again "
               "(finished runs are skipped)", file=sys.stderr)

@@ -1,12 +1,14 @@
 """`make study` / `make study-quick` (tb3nav.recipes.study): the grids of conf/study_grid/ cover what issue 18 asks
 (48 cells, three DreamerV3 seeds at 360 beams, at most 100k env steps, stages 5 and 6 inside the 4 -> 5 -> 6 chain,
-two joblib jobs of one thread), every grid composes into valid runs, and the launcher, the curriculum, the export
-and the report compose end to end (a one-chain grid, `slow`)."""
+two joblib jobs of one thread), every grid composes into valid runs, a chain's finished link outlives a lost
+runs_root through its results folder, and the launcher, the curriculum, the export and the report compose end to
+end (a one-chain grid, `slow`)."""
 
 from __future__ import annotations
 
 import itertools
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -15,10 +17,12 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
 from conftest import compose_config
-from tb3nav.platform.curriculum import curriculum_links
+from tb3nav.platform.curriculum import curriculum_links, train_curriculum
 from tb3nav.platform.files import file_sha256
+from tb3nav.platform.report import export_run
 from tb3nav.recipes.report import ACTION_PROBE
-from tb3nav.recipes.study import StudyRunConfig, finished_runs, run_study
+from tb3nav.recipes.study import (StudyRunConfig, chained_stages, finished_runs, publish_links, restore_links,
+                                  run_study)
 
 STUDY_ROWS = {"dreamerv3_small": "DreamerV3", "dreamerv3": "DreamerV3", "sac": "SAC", "td3": "TD3", "ddpg": "DDPG"}
 
@@ -92,6 +96,43 @@ def test_every_grid_composes_into_valid_runs(grid):
         for job in (jobs[0], jobs[-1]):  # the first and last of the product: every key's first and last value
             links = curriculum_links(compose_config([item for item in job if not item.startswith("hydra")]))
             assert [link.train.init_from is not None for link in links] == [False] + [True] * (len(links) - 1)
+
+
+def test_the_chained_stages_are_every_link_but_a_chains_last():
+    assert chained_stages(_study_config("full")) == {4, 5}
+    assert chained_stages(_study_config("quick")) == {4}
+
+
+def test_a_lost_runs_root_gives_back_the_finished_link_and_the_next_link_starts_from_the_same_checkpoint(tmp_path):
+    options = StudyRunConfig(runs_root=str(tmp_path / "runs"), results_root=str(tmp_path / "results"),
+                             grids={"tiny": ["algo=td3", "train.curriculum=[4,5]"]})
+    overrides = ["experiment=debug", "logger=files", "logger.progress_bar=false", "train.total_env_steps=128",
+                 "train.eval_every=0", "train.eval_episodes=2", "train.checkpoint_every=0", "algo=td3",
+                 "train.curriculum=[4,5]", f"runs_root={options.runs_root}"]
+    first, second = (tmp_path / "runs" / "td3" / f"stage{stage}-beams10-seed0" for stage in (4, 5))
+    train_curriculum(compose_config(overrides))
+    runs = finished_runs(options.runs_root)
+    assert publish_links(options, runs) == [], "nothing is published before the export made the results folders"
+    for run_dir in runs:
+        export_run(run_dir, options.results_root)
+    published = tmp_path / "results" / "td3" / "stage4-beams10-seed0" / "last.pt"
+    assert publish_links(options, runs) == [published], "the last link starts no other: not published"
+    assert file_sha256(published) == file_sha256(first / "last.pt") and publish_links(options, runs) == []
+    before = json.loads((second / "eval.json").read_text())
+
+    shutil.rmtree(options.runs_root)  # the machine is lost; the results tree was committed
+    assert restore_links(options) == [first] and restore_links(options) == []
+    assert finished_runs(options.runs_root) == [], "a given-back link is not exported again"
+    train_curriculum(compose_config(overrides))
+    assert file_sha256(first / "last.pt") == file_sha256(published), "link 1 trained again"
+    after = json.loads((second / "eval.json").read_text())
+    assert after["init_from"]["sha256"] == before["init_from"]["sha256"] == file_sha256(published)
+    assert after["per_episode"] == before["per_episode"], "link 2 is the run it was"
+
+    stale = json.loads((published.parent / "eval.json").read_text()) | {"code_commit": "0" * 40}
+    (published.parent / "eval.json").write_text(json.dumps(stale))
+    shutil.rmtree(options.runs_root)
+    assert restore_links(options) == [], "a link of other code is trained again, not given back"
 
 
 @pytest.mark.slow

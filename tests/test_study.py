@@ -148,6 +148,7 @@ def test_the_study_path_trains_a_chain_through_joblib_then_exports_and_reports(t
     link = json.loads((results / "stage5-beams10-seed0" / "eval.json").read_text())
     assert link["init_from"]["path"] == str(tmp_path / "runs" / "td3" / "stage4-beams10-seed0" / "last.pt")
     assert (results / "stage5-beams10-seed0" / "policy.pt").is_file()
+    assert [p.parent.name for p in results.glob("*/last.pt")] == ["stage4-beams10-seed0"], "link 1 published"
     probe = json.loads((results / "stage5-beams10-seed0" / ACTION_PROBE).read_text())  # the report probed its policy
     assert probe["algo"] == "td3" and probe["samples"] == 64 * 8
     assert probe["policy_sha256"] == file_sha256(results / "stage5-beams10-seed0" / "policy.pt")

@@ -36,7 +36,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from tb3nav.platform.cli import check_overrides
-from tb3nav.platform.files import file_sha256
+from tb3nav.platform.files import atomic_write, file_sha256
 from tb3nav.platform.provenance import SOURCE_REPO
 from tb3nav.platform.report import RUN_FOLDER, stale_reason
 
@@ -123,10 +123,8 @@ def publish_links(options: StudyRunConfig, runs: list[Path]) -> list[Path]:
             continue
         if target.is_file() and file_sha256(target) == file_sha256(source):
             continue
-        partial = target.with_name(f".{target.name}.partial")
-        shutil.copyfile(source, partial)
-        partial.replace(target)  # whole or absent: a killed copy leaves no last.pt to give back
-        written.append(target)
+        with source.open("rb") as checkpoint:  # whole or absent: a killed copy leaves no last.pt to give back
+            written.append(atomic_write(target, lambda out: shutil.copyfileobj(checkpoint, out)))
     return written
 
 

@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 ARGS   ?=
 
-.PHONY: install train test test-all report study study-quick chaos error-cases bench-env bench-learner profile-dreamer demo agreement clean-venv
+.PHONY: install train test test-all report study study-quick chaos error-cases rerun-agreement bench-env bench-learner profile-dreamer demo agreement clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -70,6 +70,11 @@ clean-venv:
 ## tensor and the kinematic PyBullet backend and TD3 on dynamic PyBullet 5 times each -> results/chaos.json
 chaos: $(STAMP)
 	$(PY) -m benchmarks.chaos $(ARGS)
+
+## Each results folder against its earlier committed versions by other code, same config and budget (git history):
+## per-episode eval.csv byte for byte -> results/rerun_agreement.json
+rerun-agreement: $(STAMP)
+	$(PY) -m benchmarks.rerun_agreement $(ARGS)
 
 ## Every user error of issue 17 as a real command line: exit status, stderr, files written -> results/error_cases.json
 error-cases: $(STAMP)

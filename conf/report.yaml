@@ -29,6 +29,11 @@ benchmarks:
               pybullet_vs_exact.max_m]
   - file: bench_policy.json
     title: Policy latency
+  - file: rerun_agreement.json
+    title: Cells trained again on later code (per-episode evaluation against the earlier run's)
+    command: make rerun-agreement
+    columns: [folder, old_code_commit, new_code_commit, code_files_changed, old_success, new_success, env_steps,
+              eval_csv_identical]
 
 hydra:
   run:

@@ -8,7 +8,8 @@ folder's version at ``HEAD``: the per-episode ``eval.csv`` byte for byte, and th
 Earlier versions come from git history (``git log`` of each ``eval.json``), newest first, one per code commit. Two
 configs are the same when their ``config.yaml`` agree on every key that the config hash covers; a pair whose
 configs differ (e.g. a preset changed between the runs) or whose final evaluations came at other env steps (a
-budget raised later: the budget is outside the hash) is counted in ``not_comparable`` and not compared.
+budget raised later: the budget is outside the hash) is counted in ``not_comparable`` and not compared. A chain link's
+record says whether both runs started from the same checkpoint file (``same_start``: its sha256).
 """
 
 from __future__ import annotations
@@ -76,6 +77,11 @@ def earlier_versions(folder: str, repo: Path = ROOT) -> Iterator[tuple[str, dict
             yield commit, summary
 
 
+def _start(summary: dict[str, Any]) -> str | None:
+    """The sha256 of the checkpoint a run started from (``train.init_from``), ``None`` for a fresh start."""
+    return (summary.get("init_from") or {}).get("sha256")
+
+
 def pairs(results: str = "results", repo: Path = ROOT) -> tuple[list[dict[str, Any]], int]:
     """The compared pairs of every folder under ``results``, and the number left out (another config or budget)."""
     records, not_comparable = [], 0
@@ -97,7 +103,7 @@ def pairs(results: str = "results", repo: Path = ROOT) -> tuple[list[dict[str, A
                 "code_files_changed": code_files_changed(old_summary["code_commit"], new_summary["code_commit"], repo),
                 "old_success": old_summary["success_rate"], "new_success": new_summary["success_rate"],
                 "env_steps": new_summary["env_steps"], "episodes": new_summary.get("episodes"),
-                "eval_csv_identical": old_csv == new_csv,
+                "same_start": _start(old_summary) == _start(new_summary), "eval_csv_identical": old_csv == new_csv,
             })
     return records, not_comparable
 

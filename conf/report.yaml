@@ -33,7 +33,7 @@ benchmarks:
     title: Cells trained again on later code (per-episode evaluation against the earlier run's)
     command: make rerun-agreement
     columns: [folder, old_code_commit, new_code_commit, code_files_changed, old_success, new_success, env_steps,
-              eval_csv_identical]
+              same_start, eval_csv_identical]
 
 hydra:
   run:

@@ -22,13 +22,14 @@ def _commit(repo: Path, message: str) -> str:
     return _git(repo, "rev-parse", "HEAD")
 
 
-def _version(repo: Path, code: str, csv: str, config: dict, env_steps: int = 100) -> str:
+def _version(repo: Path, code: str, csv: str, config: dict, env_steps: int = 100, start: str | None = None) -> str:
     """Commit a version of ``results/td3/stage1-beams10-seed0`` made by code commit ``code``."""
     folder = repo / "results/td3/stage1-beams10-seed0"
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "eval.csv").write_text(csv)
     (folder / "config.yaml").write_text(yaml.safe_dump(config))
-    summary = {"code_commit": code, "success_rate": csv.count("success") / 2, "env_steps": env_steps, "episodes": 2}
+    summary = {"code_commit": code, "success_rate": csv.count("success") / 2, "env_steps": env_steps, "episodes": 2,
+               "init_from": start and {"sha256": start}}
     (folder / "eval.json").write_text(json.dumps(summary))
     return _commit(repo, f"results on {code[:7]}")
 
@@ -56,7 +57,7 @@ def test_pairs_compare_each_earlier_code_commit_of_the_same_config_and_budget(tm
     csv = "robot,outcome\n0,success\n1,timeout\n"
     _version(repo, same, csv.replace("timeout", "success"), CONFIG)  # an older version of that code: not compared
     _version(repo, same, csv, CONFIG)
-    _version(repo, changed, csv.replace("timeout", "success"), CONFIG)
+    _version(repo, changed, csv.replace("timeout", "success"), CONFIG, start="a chain link's checkpoint")
     _version(repo, other_config, csv, {**CONFIG, "algo": {"name": "td3", "tau": 0.01}})
     _version(repo, other_budget, csv, CONFIG, env_steps=50)
     _version(repo, head, csv, CONFIG)
@@ -68,5 +69,6 @@ def test_pairs_compare_each_earlier_code_commit_of_the_same_config_and_budget(tm
                                                                                   (same[:7], True)]
     assert records[1] == {"folder": "td3/stage1-beams10-seed0", "old_code_commit": same[:7],
                           "new_code_commit": head[:7], "code_files_changed": 1, "old_success": 0.5,
-                          "new_success": 0.5, "env_steps": 100, "episodes": 2, "eval_csv_identical": True}
-    assert records[0]["old_success"] == 1.0
+                          "new_success": 0.5, "env_steps": 100, "episodes": 2, "same_start": True,
+                          "eval_csv_identical": True}
+    assert (records[0]["old_success"], records[0]["same_start"]) == (1.0, False)

@@ -7,9 +7,9 @@ ARGS   ?=
 
 .PHONY: install train test test-all report study study-quick chaos error-cases rerun-agreement bench-env bench-learner profile-dreamer demo agreement clean-venv
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q -e '.[test,export,sweep]'
+	$(PY) -m pip install -q -e '.[test,export,sweep]' -c constraints.txt
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -47,7 +47,7 @@ bench-env: $(STAMP)
 ## Learner speed (updates/s, replayed transitions/s, the matrix-product limit, vs Stable-Baselines3)
 ## -> results/bench_learner.json (ARGS="--quick": 2 s per record)
 bench-learner: $(STAMP)
-	$(PY) -m pip install -q -e '.[bench]'
+	$(PY) -m pip install -q -e '.[bench]' -c constraints.txt
 	$(PY) -m benchmarks.bench_learner $(ARGS)
 
 ## Where a DreamerV3 update's time goes, at 1 and 2 threads: the loss pieces, backward, optimiser and top ops

@@ -118,3 +118,26 @@ def test_installed_wheel_imports_from_repo_root(wheel, tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert str(target) in out.stdout.splitlines()[0]
+
+
+def test_constraints_pin_every_installed_requirement_inside_its_range():
+    # make install takes constraints.txt (pip -c): each runtime, test, export and sweep requirement of pyproject.toml
+    # must be pinned there to one version that its range allows, or a fresh install may train on other libraries.
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = [*project["dependencies"], *(r for extra in ("test", "export", "sweep")
+                                          for r in project["optional-dependencies"][extra])]
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            pins[canonicalize_name(name)] = version.strip()
+    for text in wanted:
+        requirement = Requirement(text)
+        version = pins.get(canonicalize_name(requirement.name))
+        assert version, f"constraints.txt pins no version of {requirement.name}"
+        assert requirement.specifier.contains(version, prereleases=True), f"{requirement.name}=={version}: {text}"

@@ -58,9 +58,8 @@ def flat(tree: Any, prefix: str = "") -> dict[str, Any]:
 def config_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """The dotted keys, among those the config hash covers, where two run configs differ."""
     a, b = flat(old), flat(new)
-    excluded = tuple(HASH_EXCLUDED_KEYS)
-    return sorted(key for key in a.keys() | b.keys()
-                  if a.get(key) != b.get(key) and not any(key == x or key.startswith(x + ".") for x in excluded))
+    return sorted(key for key in a.keys() | b.keys() if a.get(key) != b.get(key)
+                  and not any(key == x or key.startswith(x + ".") for x in HASH_EXCLUDED_KEYS))
 
 
 def earlier_versions(folder: str, repo: Path = ROOT) -> Iterator[tuple[str, dict[str, Any]]]:

@@ -67,6 +67,7 @@ algo:
   critic_units: 128
   policy_min_std: 0.1
   policy_max_std: 1.0
+  policy_dist: trunc_normal
   imagination_horizon: 15
   discount: 0.997
   lmbda: 0.95
@@ -110,7 +111,7 @@ logger:
   log_every: 1000
   progress_bar: false
 train:
-  total_env_steps: 30000
+  total_env_steps: 100000
   frames_per_batch: 64
   eval_every: 5000
   eval_episodes: 100

@@ -67,6 +67,7 @@ algo:
   critic_units: 128
   policy_min_std: 0.1
   policy_max_std: 1.0
+  policy_dist: trunc_normal
   imagination_horizon: 15
   discount: 0.997
   lmbda: 0.95

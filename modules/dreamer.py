@@ -4,7 +4,8 @@ Hafner et al. 2023, "Mastering Diverse Domains through World Models" (https://ar
 from TorchRL 0.15's parts: the networks of :mod:`tb3nav.modules.world_model` (``RSSMPriorV3`` block GRU,
 ``RSSMPosteriorV3``, ``RSSMRolloutV3``, ``DreamerV3MLP``, ``SymExpTwoHot``), ``DreamerV3ModelLoss`` /
 ``DreamerV3ActorLoss`` / ``DreamerV3ValueLoss`` / ``DreamerV3Loss``, one ``DreamerV3Optimizer`` (three parameter
-groups: model, actor, critic) and ``DreamerV3OptimizationStepper`` (eager by default; ``compile_train_step`` /
+groups: model, actor, critic) and ``DreamerV3OptimizationStepper`` (eager by default; ``compile_losses``,
+``compile_train_step`` /
 ``cudagraph`` are config flags).
 
 Discount. The study's discount 0.997 is encoded as TorchRL's recipe does: the continuation head is trained
@@ -63,6 +64,7 @@ from torchrl.objectives import (
 from torchrl.objectives.dreamer_v3 import categorical_kl_terms, symlog
 from torchrl.trainers.algorithms import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
+from tb3nav.modules.compiled import compiled_or_eager
 from tb3nav.modules.policies import FixedExplorationPolicy
 from tb3nav.modules.replay import RewardCentredSliceSampler
 from tb3nav.modules.world_model import (
@@ -110,7 +112,10 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     ``num_robots * seq_len`` so that every robot's stream holds one slice), ``reward_replay_fraction`` (0, plain
     DreamerV3: the share of each batch's slices drawn around stored transitions with a positive reward, i.e. the
     sparse +100 goal events; see :class:`SequenceReplayBuffer`).
-    Execution: ``compile_train_step``, ``cudagraph`` (CUDA only), ``rssm_scan_unroll``, ``mixed_precision``.
+    Execution: ``compile_losses`` (``torch.compile`` of the world-model, actor and value losses' forwards, their
+    backwards with them, through :func:`tb3nav.modules.compiled.compiled_or_eager`: cached on disk, eager with one
+    warning where no compiler works), ``compile_train_step`` (TorchRL's compile of the whole step), ``cudagraph``
+    (CUDA only), ``rssm_scan_unroll``, ``mixed_precision``.
     ``observation_key``: the env's flat observation entry.
     """
 
@@ -161,6 +166,7 @@ class DreamerV3Config(AlgoConfig, WorldModelSizes):
     prefill_steps: int = 500
     reward_replay_fraction: float = 0.0
     # execution
+    compile_losses: bool = False
     compile_train_step: bool = False
     cudagraph: bool = False
     rssm_scan_unroll: int = 8
@@ -304,6 +310,8 @@ class DreamerV3(Algorithm):
 
         self._build_networks(action_spec)
         self.loss = self._build_losses(self._part_weights(observation_slices))
+        if cfg.compile_losses:
+            self._compile_loss_forwards()
         self.target_updater = SoftUpdate(self.value_loss, tau=cfg.slow_critic_tau)
         self.optimizer = self._build_optimizer()
         # Eager by default; compile_train_step / cudagraph are TorchRL's own options of the stepper.
@@ -363,6 +371,17 @@ class DreamerV3(Algorithm):
             lmbda=cfg.lmbda,
         )
         return loss.to(self.device)  # the losses' two-hot bins and return statistics
+
+    def _compile_loss_forwards(self) -> None:
+        """Compile the forward of each of the three losses in place (``DreamerV3Loss`` calls them as modules).
+
+        Compiling the three pieces, rather than the whole step, keeps the compile to minutes: at small widths most
+        of an eager update is the dispatch of elementwise ops (RMSNorm, SiLU, the categoricals, the two-hot and
+        lambda-return arithmetic), which the compiled graphs fuse. A compile failure is raised before a graph runs,
+        so the eager re-run of that call sees the actor loss's return statistics unchanged.
+        """
+        for loss in (self.model_loss, self.actor_loss, self.value_loss):
+            loss.forward = compiled_or_eager(loss.forward, f"{type(loss).__name__}.forward")
 
     def _build_model_loss(self, part_weights: Mapping[str, tuple[slice, float]]) -> PartWeightedModelLoss:
         """The world-model loss: KL-balanced dynamics and representation terms, symlog L2 reconstruction weighted

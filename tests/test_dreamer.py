@@ -571,3 +571,25 @@ def test_the_nav_env_names_its_observation_parts():
         assert torch.equal(td["observation"][..., part], td[key])
     algo = build_dreamerv3(debug_config(reco_part_weights={"goal": 3.0}), env)
     assert algo.model_loss.part_weights == {"goal": (slice(10, 12), 3.0)}
+
+
+# ------------------------------------------------------------------------------------------------ compiled losses
+def test_compiled_losses_update_as_the_eager_ones(fixed_batch):
+    """Same math: with ``compile_losses`` three updates on the same batches and seeds give the eager path's
+    metrics and weights within 1e-5 relative, and each gradient within 1e-5 of the eager one's norm (fused kernels
+    sum in another order; Inductor's ``fallback_random`` draws the same samples)."""
+    torch.manual_seed(0)
+    eager = make_algo()
+    compiled = make_algo(compile_losses=True)
+    compiled.load_state_dict(eager.state_dict())
+    for i in range(3):
+        metrics = []
+        for algo in (eager, compiled):
+            torch.manual_seed(i)
+            metrics.append(algo.update(fixed_batch.clone()))
+        for key, value in metrics[0].items():
+            assert metrics[1][key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
+        for a, b in zip(compiled.loss.parameters(), eager.loss.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            if b.grad is not None:
+                assert (a.grad - b.grad).norm() <= 1e-5 * b.grad.norm() + 1e-7

@@ -50,6 +50,11 @@ bench-learner: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]' -c constraints.txt
 	$(PY) -m benchmarks.bench_learner $(ARGS)
 
+## End-to-end training speed of config variants, back to back (default: dreamerv3_small stage 1 at 360 beams,
+## eager against compile_losses) -> results/bench_train.json
+bench-train: $(STAMP)
+	$(PY) -m benchmarks.bench_train $(ARGS)
+
 ## Where a DreamerV3 update's time goes, at 1 and 2 threads: the loss pieces, backward, optimiser and top ops
 ## (ARGS="--compiled-networks": also what compiling its networks buys) -> results/profile_dreamer.json
 profile-dreamer: $(STAMP)

@@ -1,9 +1,10 @@
 """``torch.compile`` of a loss computation with an on-disk cache and a one-warning fallback to eager.
 
 The model-free updates spend about half their CPU time outside the matrix products, in the Python of TorchRL's
-losses (tensordict bookkeeping, functional calls over the stacked critics, distributions); compiling the loss's
-forward (its backward comes compiled with it, through AOTAutograd) removes most of that. The optimiser steps and
-the target update stay eager: they are fused kernels already.
+losses (tensordict bookkeeping, functional calls over the stacked critics, distributions); DreamerV3's small
+networks spend most of theirs dispatching elementwise ops (RMSNorm, SiLU, categoricals, two-hot and lambda-return
+arithmetic). Compiling a loss's forward (its backward comes compiled with it, through AOTAutograd) removes most of
+that. The optimiser steps and the target update stay eager: they are fused or foreach kernels already.
 """
 
 from __future__ import annotations

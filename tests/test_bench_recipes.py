@@ -25,6 +25,26 @@ def _run(args, cwd):
     return out
 
 
+def test_bench_train_writes_runs_and_ratios(tmp_path):
+    out = tmp_path / "train.json"
+    _run(["benchmarks.bench_train", "--algo", "dreamerv3", "--set", "train.algo_preset=debug", "--env-steps", "200",
+          "--eval-episodes", "1", "--repeats", "1", "--variant", "one=seed=0", "--variant", "two=seed=1",
+          "--out", str(out)], ROOT)
+    result = json.loads(out.read_text())
+    assert [(r["variant"], r["repeat"]) for r in result["runs"]] == [("one", 0), ("two", 0)]
+    assert all(r["env_steps"] >= 200 and r["env_steps_per_s"] > 0 and r["wall_s"] > 0 for r in result["runs"])
+    one, two = result["summary"]["one"], result["summary"]["two"]
+    assert one["env_steps_per_s_vs_first"] == 1.0
+    assert two["env_steps_per_s_vs_first"] == pytest.approx(two["env_steps_per_s"] / one["env_steps_per_s"], rel=1e-2)
+
+
+def test_bench_train_rejects_a_malformed_variant(tmp_path):
+    out = subprocess.run([PY, "-m", "benchmarks.bench_train", "--variant", "nothing", "--out", str(tmp_path / "x")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--variant: expected NAME=KEY=VALUE" in out.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_bench_learner_writes_records(tmp_path):
     out = tmp_path / "learner.json"
     _run(["benchmarks.bench_learner", "--algos", "td3,dreamerv3", "--beams", "10", "--preset", "debug",

@@ -10,6 +10,10 @@ defaults:
 # action box. The schema's default, tanh_normal, squashes the sample instead (its entropy has no floor: an actor
 # that saturates stops exploring, docs/training.md) and is what runs made before this field still load with.
 policy_dist: trunc_normal
+# torch.compile of the three losses' forwards (tb3nav.modules.compiled: cached on disk, eager with one warning where
+# no compiler works): faster updates for a one-off compile per thread count (results/bench_learner_compile_losses.json,
+# results/bench_train.json, docs/training.md).
+compile_losses: true
 
 presets:
   debug:  # a world model and a replay small enough for a whole CI run in seconds (train.algo_preset=debug)
@@ -34,3 +38,4 @@ presets:
     replay_capacity: 4096
     prefill_steps: 16
     lr_warmup_steps: 0
+    compile_losses: false  # a cold compile takes minutes: CI runs the eager path

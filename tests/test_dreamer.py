@@ -491,9 +491,12 @@ def test_yaml_presets_compose_and_inherit():
         with pytest.raises(Exception, match="deter"):  # the schema types every field
             compose(config_name="dreamerv3_small", overrides=["deter=wide"])
     study_cfg, small_cfg = coerce_config(study), coerce_config(small)
-    # the YAML holds the schema's defaults but for DreamerV3's actor (the schema keeps the one older runs load with)
-    assert study_cfg == DreamerV3Config(presets=study_cfg.presets, policy_dist="trunc_normal")
+    # the YAML holds the schema's defaults but for DreamerV3's actor and the compiled losses (the schema keeps what
+    # older runs load with: their configs lack both fields)
+    assert study_cfg == DreamerV3Config(presets=study_cfg.presets, policy_dist="trunc_normal", compile_losses=True)
     assert small_cfg.policy_dist == "trunc_normal" and DreamerV3Config().policy_dist == "tanh_normal"
+    assert small_cfg.compile_losses and not DreamerV3Config().compile_losses
+    assert study_cfg.presets["debug"]["compile_losses"] is False  # CI trains the debug preset eagerly
     assert (study_cfg.deter, study_cfg.stoch, study_cfg.classes, study_cfg.encoder_units) == (256, 16, 16, 512)
     replay = (study_cfg.batch_size, study_cfg.seq_len, study_cfg.train_ratio, study_cfg.prefill_steps)
     assert replay == (16, 64, 512, 500)

@@ -577,6 +577,9 @@ def test_the_nav_env_names_its_observation_parts():
 
 
 # ------------------------------------------------------------------------------------------------ compiled losses
+# A cold Inductor compile of the three debug-size losses costs about 330 s of CPU, a CI suite's worth of headroom
+# (make test-all runs it; make bench-learner and the study presets compile the same code).
+@pytest.mark.slow
 def test_compiled_losses_update_as_the_eager_ones(fixed_batch):
     """Same math: with ``compile_losses`` three updates on the same batches and seeds give the eager path's
     metrics and weights within 1e-5 relative, and each gradient within 1e-5 of the eager one's norm (fused kernels

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 from benchmarks.bench_env import code_commit
+from tb3nav.platform.metrics import read_jsonl
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "results" / "bench_train.json"
@@ -44,7 +45,8 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
 
 
 def train_once(common: list[str], overrides: list[str], workdir: Path, cache_dir: Path | None) -> dict:
-    """One ``tb3nav-train`` process in ``workdir``: its wall clock and the loop's figures from ``eval.json``."""
+    """One ``tb3nav-train`` process in ``workdir``: its wall clock, ``eval.json``'s loop wall clock and env steps,
+    and the loop's last logged rates from ``metrics.jsonl``."""
     env = {**os.environ, "WANDB_MODE": "disabled"}
     if cache_dir is not None:
         env["TORCHINDUCTOR_CACHE_DIR"] = str(cache_dir)
@@ -56,8 +58,8 @@ def train_once(common: list[str], overrides: list[str], workdir: Path, cache_dir
     if out.returncode != 0:
         raise SystemExit(f"error: bench_train: {' '.join(overrides)} failed:\n{out.stderr[-2000:]}")
     result = json.loads((workdir / "eval.json").read_text())
-    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines() if line.strip()]
-    timing = [row for row in rows if "time/env_steps_per_s" in row][-1]  # the loop's running figures, last logged
+    # the loop's running figures, last logged
+    timing = [row for row in read_jsonl(workdir / "metrics.jsonl") if "time/env_steps_per_s" in row][-1]
     return {"wall_s": round(wall_s, 2), "loop_wall_s": round(result["wall_clock_s"], 2),
             "env_steps": result["env_steps"], "env_steps_per_s": round(timing["time/env_steps_per_s"], 3),
             "updates_per_s": round(timing["time/updates_per_s"], 4)}

@@ -3,7 +3,7 @@
 
     python -m benchmarks.bench_learner [--algos sac,td3,ddpg,dreamerv3,dreamerv3_small] [--beams 10,360]
                                          [--threads auto|N[,M]] [--min-time 10] [--quick] [--no-sb3]
-                                         [--set algo.compile_loss=true] [--out results/bench_learner.json]
+                                         [--set algo.compile_losses=false] [--out results/bench_learner.json]
 
 Each record, one per (algo, preset, beams, threads), builds the algorithm exactly as ``tb3nav-train`` does (same
 Hydra config, shapes from the env's specs), fills its replay buffer with a random rollout of the batched env, then
@@ -110,7 +110,7 @@ def build_learners(
         overrides.append(f"train.algo_preset={preset}")
     with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
-    cfg = apply_algo_preset(cfg)
+    cfg = apply_algo_preset(cfg, overrides)
     env = make_env_stack(cfg.env, seed=0, num_robots=num_robots)
     try:
         build = resolve_callable(cfg.algo.builder)
@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-robots", type=int, default=8)
     parser.add_argument("--preset", default=None, help="an algo preset, e.g. debug (smoke runs)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a Hydra override for every record, e.g. algo.compile_loss=true (repeatable)")
+                        help="a Hydra override for every record, e.g. algo.compile_losses=false (repeatable)")
     parser.add_argument("--out", default="results/bench_learner.json")
     args = parser.parse_args(argv)
     if not args.no_sb3 and importlib.util.find_spec("stable_baselines3") is None:

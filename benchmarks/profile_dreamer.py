@@ -50,7 +50,7 @@ from tensordict.nn import TensorDictModule  # noqa: E402
 
 from benchmarks.bench_env import code_commit  # noqa: E402
 from benchmarks.bench_learner import MATMUL_OPS, build_learners  # noqa: E402
-from tb3nav.modules.compiled import CACHE_DIR, INDUCTOR_OPTIONS  # noqa: E402
+from tb3nav.modules.compiled import INDUCTOR_OPTIONS  # noqa: E402
 from tb3nav.platform.config import register_configs  # noqa: E402
 
 PIECES = ("model_loss", "actor_loss", "value_loss", "rest_of_loss", "zero_grad_and_backward", "optimizer_step",
@@ -126,7 +126,6 @@ def top_ops(learner, replay, rows: int = 12) -> dict:
 
 def compile_networks(learner) -> int:
     """Compile, in place, the module of every ``TensorDictModule`` in the learner's loss; the number compiled."""
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(CACHE_DIR))
     seen = set()
     for wrapper in learner.loss.modules():
         network = getattr(wrapper, "module", None) if isinstance(wrapper, TensorDictModule) else None

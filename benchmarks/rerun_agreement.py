@@ -23,6 +23,7 @@ from typing import Any, Iterator
 
 import yaml
 
+from tb3nav.platform.benchmark_page import dotted_keys
 from tb3nav.platform.config import HASH_EXCLUDED_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,19 +46,9 @@ def code_files_changed(old: str, new: str, repo: Path = ROOT) -> int:
     return len(git("diff", "--name-only", old, new, "--", *CODE_DIRS, repo=repo).split())
 
 
-def flat(tree: Any, prefix: str = "") -> dict[str, Any]:
-    """Nested dicts as dotted keys."""
-    if not isinstance(tree, dict):
-        return {prefix[:-1]: tree}
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        out.update(flat(value, f"{prefix}{key}."))
-    return out
-
-
 def config_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """The dotted keys, among those the config hash covers, where two run configs differ."""
-    a, b = flat(old), flat(new)
+    a, b = dotted_keys(old), dotted_keys(new)
     return sorted(key for key in a.keys() | b.keys() if a.get(key) != b.get(key)
                   and not any(key == x or key.startswith(x + ".") for x in HASH_EXCLUDED_KEYS))
 

@@ -5,22 +5,21 @@ losses (tensordict bookkeeping, functional calls over the stacked critics, distr
 networks spend most of theirs dispatching elementwise ops (RMSNorm, SiLU, categoricals, two-hot and lambda-return
 arithmetic). Compiling a loss's forward (its backward comes compiled with it, through AOTAutograd) removes most of
 that. The optimiser steps and the target update stay eager: they are fused or foreach kernels already.
+
+Inductor keeps its FX-graph and AOTAutograd caches on disk, in ``TORCHINDUCTOR_CACHE_DIR`` (torch's default:
+``/tmp/torchinductor_<user>``; importing torchrl fixes it, so set it before Python starts to move it), and a later
+run with the same shapes and thread count skips code generation.
 """
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Callable
-from pathlib import Path
 
 import torch
 
-__all__ = ["CACHE_DIR", "compiled_or_eager"]
+__all__ = ["INDUCTOR_OPTIONS", "compiled_or_eager"]
 
-#: Inductor's FX-graph and AOTAutograd caches live here between runs (unless TORCHINDUCTOR_CACHE_DIR is set), so a
-#: second run with the same shapes skips code generation.
-CACHE_DIR = Path.home() / ".cache" / "tb3nav" / "inductor"
 #: ``fallback_random``: random ops draw from ATen's generator as in eager, so a seeded compiled run samples the
 #: same actions and noise as an eager one (the same-math test and exact resume rely on it).
 INDUCTOR_OPTIONS = {"fallback_random": True}
@@ -30,7 +29,6 @@ def compiled_or_eager(fn: Callable, what: str, backend: str | Callable = "induct
     """``torch.compile(fn)``. If compiling fails (no C++ compiler, an unsupported construct), warn once naming
     ``what`` and run ``fn`` eagerly from then on; the failed call is re-run eagerly, which is safe because ``fn``
     (a loss forward) changes no state before it returns."""
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(CACHE_DIR))
     options = INDUCTOR_OPTIONS if backend == "inductor" else None
     current = [torch.compile(fn, backend=backend, options=options)]
 

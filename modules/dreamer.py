@@ -4,9 +4,8 @@ Hafner et al. 2023, "Mastering Diverse Domains through World Models" (https://ar
 from TorchRL 0.15's parts: the networks of :mod:`tb3nav.modules.world_model` (``RSSMPriorV3`` block GRU,
 ``RSSMPosteriorV3``, ``RSSMRolloutV3``, ``DreamerV3MLP``, ``SymExpTwoHot``), ``DreamerV3ModelLoss`` /
 ``DreamerV3ActorLoss`` / ``DreamerV3ValueLoss`` / ``DreamerV3Loss``, one ``DreamerV3Optimizer`` (three parameter
-groups: model, actor, critic) and ``DreamerV3OptimizationStepper`` (eager by default; ``compile_losses``,
-``compile_train_step`` /
-``cudagraph`` are config flags).
+groups: model, actor, critic) and ``DreamerV3OptimizationStepper``. Execution is a config choice:
+``compile_losses`` (on in both presets, ``conf/algo/dreamerv3.yaml``), ``compile_train_step`` and ``cudagraph``.
 
 Discount. The study's discount 0.997 is encoded as TorchRL's recipe does: the continuation head is trained
 towards ``discount * (1 - terminated)`` (``continue_target_scale``), the imagination λ-returns use ``gamma=1``

@@ -65,7 +65,6 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.modules import AdditiveGaussianModule, OrnsteinUhlenbeckProcessModule
 from torchrl.objectives import SACLoss, SoftUpdate, TD3Loss, ValueEstimators
 
-from tb3nav.modules.compiled import compiled_or_eager
 from tb3nav.modules.networks import (
     ACTION_KEY,
     OBSERVATION_KEY,
@@ -119,9 +118,6 @@ class OffPolicyConfig(AlgoConfig):
             125 steps each, under one 300-step episode, so learning starts early in a ~100k-step run (TD3's
             reference uses 25k for 1M-step MuJoCo runs, i.e. a similar 1-2.5 % of the budget).
         updates_per_env_step: gradient updates per env step (UTD ratio).
-        compile_loss: ``torch.compile`` the TorchRL loss's forward and backward (tb3nav.modules.compiled: cached on
-            disk, eager with one warning where no compiler works); the optimiser steps and target update stay
-            eager. Off by default: it wins per update, but its first compile costs minutes on these CPUs.
     """
 
     actor_hidden: list[int] = field(default_factory=lambda: [400, 300])
@@ -133,7 +129,6 @@ class OffPolicyConfig(AlgoConfig):
     loss_function: str = "l2"
     prefill_steps: int = 1_000
     updates_per_env_step: float = 1.0
-    compile_loss: bool = False
     #: ``debug``: networks and buffers small enough for a whole CI run in seconds (``train.algo_preset=debug``).
     presets: dict[str, Any] = field(default_factory=lambda: {"debug": {
         "actor_hidden": [32, 32], "critic_hidden": [32, 32], "batch_size": 32, "replay_size": 2000,
@@ -361,11 +356,6 @@ class _ModelFreeAlgorithm(Algorithm):
         }
         self._eval_policy = FixedExplorationPolicy(self.actor, ExplorationType.DETERMINISTIC)
 
-    def _loss_call(self, method: str):
-        """``self.loss`` itself (``forward``) or its ``value_loss`` / ``actor_loss``, compiled if ``compile_loss``."""
-        fn = self.loss if method == "forward" else getattr(self.loss, method)
-        return compiled_or_eager(fn, f"{type(self.loss).__name__}.{method}") if self.cfg.compile_loss else fn
-
     def _build_actor(self) -> TensorDictModuleBase:
         """The policy network: reads ``"observation"``, writes ``"action"`` within the action spec's bounds."""
         raise NotImplementedError
@@ -491,7 +481,6 @@ class SAC(_ModelFreeAlgorithm):
         super().__init__(cfg, observation_dim, action_spec, device)
         if not cfg.fixed_alpha:
             self.optimizers["alpha"] = _adam([self.loss.log_alpha], lr=cfg.alpha_lr)
-        self._losses = self._loss_call("forward")
 
     def _build_actor(self) -> TensorDictModuleBase:
         cfg = self.cfg
@@ -516,7 +505,7 @@ class SAC(_ModelFreeAlgorithm):
         batch = batch.to(self.device).copy()
         # Reward scale (Haarnoja 2018a sec. 5.2): SACLoss has no option for it, so scale this copy only.
         batch.set(("next", "reward"), batch.get(("next", "reward")) * self.cfg.reward_scale)
-        losses = self._losses(batch)
+        losses = self.loss(batch)
         # The three terms touch disjoint parameters (the actor loss sees detached critics, the critic targets are
         # computed without grad, the alpha loss sees a detached log-prob), so one backward followed by the
         # critic, actor and alpha steps equals three separate updates from the same pre-update parameters
@@ -559,7 +548,6 @@ class TD3(_ModelFreeAlgorithm):
         self.exploration = self._make_exploration(cfg.exploration)
         self._collect_policy = TensorDictSequential(self.actor, self.exploration)
         self.last_actor_loss = float("nan")
-        self._value_loss, self._actor_loss = self._loss_call("value_loss"), self._loss_call("actor_loss")
 
     def _build_actor(self) -> TensorDictModuleBase:
         return deterministic_actor(self.observation_dim, self.action_spec, self.cfg.actor_hidden, self.device)
@@ -630,7 +618,7 @@ class TD3(_ModelFreeAlgorithm):
 
     def update(self, batch: TensorDictBase) -> Mapping[str, float]:
         batch = batch.to(self.device)
-        loss_qvalue, info = self._value_loss(batch)
+        loss_qvalue, info = self.loss.value_loss(batch)
         self.optimizers["critic"].zero_grad(set_to_none=True)
         loss_qvalue.backward()
         self.optimizers["critic"].step()
@@ -638,7 +626,7 @@ class TD3(_ModelFreeAlgorithm):
         # `actor_delay` critic updates, the actor against the freshly updated critic.
         actor_updated = self.num_updates % self.cfg.actor_delay == 0
         if actor_updated:
-            loss_actor, _ = self._actor_loss(batch)
+            loss_actor, _ = self.loss.actor_loss(batch)
             self.optimizers["actor"].zero_grad(set_to_none=True)
             loss_actor.backward()
             self.optimizers["actor"].step()

@@ -19,7 +19,7 @@ from typing import Any, Sequence
 from tb3nav.platform.study_pages import GENERATED
 from tb3nav.platform.study_tables import markdown_row
 
-__all__ = ["BenchmarkTable", "benchmarks_markdown", "records_markdown"]
+__all__ = ["BenchmarkTable", "benchmarks_markdown", "dotted_keys", "records_markdown"]
 
 
 @dataclass
@@ -49,12 +49,12 @@ def benchmarks_markdown(root: Path, tables: Sequence[BenchmarkTable]) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def _flat(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def dotted_keys(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """Nested dicts as dotted keys (``pybullet_vs_tensor.max_m``)."""
     out: dict[str, Any] = {}
     for key, value in record.items():
         if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
+            out.update(dotted_keys(value, f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = value
     return out
@@ -64,12 +64,12 @@ def _records(data: Any) -> tuple[list[dict[str, Any]], dict[str, Any]] | None:
     """(records, fields of the file itself) of a benchmark file, in the shapes of the module docstring; ``None``
     for any other shape."""
     if isinstance(data, list) and data and all(isinstance(r, dict) for r in data):
-        return [_flat(r) for r in data], {}
+        return [dotted_keys(r) for r in data], {}
     if isinstance(data, dict):
         lists = [v for v in data.values() if isinstance(v, list) and v and all(isinstance(r, dict) for r in v)]
         if not lists:
-            return [_flat(data)], {}
-        return [_flat(r) for r in lists[0]], {k: v for k, v in data.items() if _scalar(v)}
+            return [dotted_keys(data)], {}
+        return [dotted_keys(r) for r in lists[0]], {k: v for k, v in data.items() if _scalar(v)}
     return None
 
 

@@ -32,7 +32,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import MISSING as MISSING_DEFAULT
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Iterator, Optional, Sequence
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
@@ -52,6 +52,7 @@ __all__ = [
     "register_configs",
     "resolve_callable",
     "apply_algo_preset",
+    "command_line_keys",
     "validate_run",
     "config_hash",
     "schema_defaults",
@@ -321,8 +322,23 @@ def resolve_callable(path: str, field_name: str = "algo.builder") -> Callable:
     return getattr(module, attr)
 
 
-def apply_algo_preset(cfg: DictConfig) -> DictConfig:
-    """Merge ``cfg.algo.presets[cfg.train.algo_preset]`` into ``cfg.algo`` (in place; returns ``cfg``).
+def command_line_keys(overrides: Sequence[str] | None = None) -> list[str]:
+    """The config keys that command-line ``overrides`` set (``algo.batch_size=7`` -> ``algo.batch_size``; deletions
+    left out). ``None``: the overrides of the running Hydra job, or none outside one (``compose`` callers pass
+    theirs)."""
+    if overrides is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return [o.key_or_group for o in OverridesParser.create().parse_overrides(list(overrides)) if not o.is_delete()]
+
+
+def apply_algo_preset(cfg: DictConfig, overrides: Sequence[str] | None = None) -> DictConfig:
+    """Merge ``cfg.algo.presets[cfg.train.algo_preset]`` into ``cfg.algo`` (in place; returns ``cfg``), beneath the
+    command line: an ``algo.<field>`` that ``overrides`` set (see :func:`command_line_keys`) keeps its value, so
+    ``experiment=debug algo.batch_size=7`` trains with batch 7.
 
     An unknown preset name is a ConfigError listing the presets; a preset naming a field the algorithm schema does
     not have is an error naming that field (the schema is struct).
@@ -333,22 +349,26 @@ def apply_algo_preset(cfg: DictConfig) -> DictConfig:
     presets = cfg.algo.get("presets") or {}
     require(preset in presets, "train.algo_preset", preset,
             f"the presets of algo {cfg.algo.name!r} are {', '.join(sorted(presets)) or 'none'}")
-    overrides = OmegaConf.to_container(presets[preset], resolve=False)
+    from_command_line = {key: OmegaConf.select(cfg, key) for key in command_line_keys(overrides)
+                         if key.startswith("algo.") and not key.startswith("algo.presets.")}
+    preset_values = OmegaConf.to_container(presets[preset], resolve=False)
     try:
-        cfg.algo = OmegaConf.merge(cfg.algo, overrides)
+        cfg.algo = OmegaConf.merge(cfg.algo, preset_values)
     except OmegaConfBaseException as error:
         raise ConfigError(f"algo.presets.{preset}: {_first_line(error)}; a preset may set only fields of the algo "
                           "schema") from error
+    for key, value in from_command_line.items():
+        OmegaConf.update(cfg, key, value, merge=False)
     return cfg
 
 
-def validate_run(cfg: DictConfig) -> DictConfig:
-    """Apply the algo preset, then check every section of a composed run config against its schema (the env's,
+def validate_run(cfg: DictConfig, overrides: Sequence[str] | None = None) -> DictConfig:
+    """Apply the algo preset (beneath the command line's ``overrides``, see :func:`apply_algo_preset`), then check every section of a composed run config against its schema (the env's,
     the algorithm's when :data:`ALGO_SCHEMAS` knows it, ``train``, ``logger``) and resolve every interpolation.
     Nothing is built or written; the first problem is a :class:`ConfigError`. Returns ``cfg``."""
     from tb3nav.envs.nav_env import NavEnvConfig
 
-    cfg = apply_algo_preset(cfg)
+    cfg = apply_algo_preset(cfg, overrides)
     as_schema(cfg.train, TrainConfig, "train")
     as_schema(cfg.logger, LoggerConfig, "logger")
     as_schema(cfg.env, NavEnvConfig, "env")

@@ -79,7 +79,7 @@ from tb3nav.platform.evaluation import OUTCOMES, EvaluationResult, evaluate_poli
 from tb3nav.platform.files import atomic_torch_save, atomic_write_text
 from tb3nav.platform.metrics import MetricLogger, start_wandb
 from tb3nav.platform.rundir import RunDirectory
-from tb3nav.platform.provenance import continued_code_state
+from tb3nav.platform.provenance import continued_code_state, machine_state
 from tb3nav.platform.warm_start import warm_start
 
 __all__ = [
@@ -488,8 +488,10 @@ def _eval_media(logger: MetricLogger, frames: list[np.ndarray] | None, stem: Pat
 
 
 def _code_fields(state: LoopState) -> dict[str, Any]:
-    """The run's code provenance as ``eval.json`` records it (what ``export_run`` and the report read)."""
-    return {"code_commit": state.code.get("commit"), "code_dirty": state.code.get("dirty")}
+    """The run's code provenance as ``eval.json`` records it (what ``export_run`` and the report read), and the
+    libraries and CPU of the process that writes it."""
+    return {"code_commit": state.code.get("commit"), "code_dirty": state.code.get("dirty"),
+            "machine": machine_state(torch.get_num_threads())}
 
 
 def _log_evaluation(run: Run, state: LoopState, summary: Mapping[str, Any], final: bool, stem: Path) -> None:

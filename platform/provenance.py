@@ -1,17 +1,22 @@
 """Which code made a file: the git commit of the source tree, and whether the folders that decide the numbers held
-uncommitted changes then (``results/`` and the docs decide none, so their changes do not count)."""
+uncommitted changes then (``results/`` and the docs decide none, so their changes do not count); and on what: the
+libraries' versions and the CPU (:func:`machine_state`)."""
 
 from __future__ import annotations
 
 import os
+import platform
 import subprocess
+from importlib import metadata
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["CODE_PATHS", "SOURCE_REPO", "code_state", "continued_code_state", "git"]
+__all__ = ["CODE_PATHS", "LIBRARIES", "SOURCE_REPO", "code_state", "continued_code_state", "git", "machine_state"]
 
 #: The folders whose code decides a result: the env, the algorithms and the loop.
 CODE_PATHS = ("envs", "modules", "platform")
+#: The installed distributions whose versions :func:`machine_state` records: the ones that decide a run's numbers.
+LIBRARIES = ("torch", "torchrl", "tensordict", "pybullet", "numpy", "gymnasium")
 #: The repository this package was loaded from.
 SOURCE_REPO = Path(__file__).resolve().parents[1]
 
@@ -48,3 +53,27 @@ def continued_code_state(recorded: dict | None, repo: str | os.PathLike = SOURCE
     same = (now["commit"] is not None and not now["dirty"]
             and git(repo, "diff", "--quiet", recorded["commit"], "HEAD", "--", *paths).returncode == 0)
     return dict(recorded) if same else {**recorded, "dirty": True}
+
+
+def machine_state(threads: int | None = None) -> dict:
+    """``{"python", <library>: version, "cpu", "cpu_count", "threads"}``: what ran a file's numbers besides the code
+    (a library missing from the environment reads ``None``)."""
+    versions = {}
+    for name in LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {"python": platform.python_version(), **versions, "cpu": _cpu_model(), "cpu_count": os.cpu_count(),
+            "threads": threads}
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else what :func:`platform.processor` says)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

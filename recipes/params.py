@@ -22,9 +22,10 @@ from tb3nav.platform.config import register_configs, validate_run
 from tb3nav.platform.loop import build_algorithm, finish_env_stack, make_env_stack
 
 
-def count_parameters(cfg: DictConfig) -> dict:
-    """``{"algo", "beams", "total", <part>: n, ...}`` from ``Algorithm.num_parameters()`` (one robot's env)."""
-    cfg = validate_run(cfg)
+def count_parameters(cfg: DictConfig, overrides: list[str] | None = None) -> dict:
+    """``{"algo", "beams", "total", <part>: n, ...}`` from ``Algorithm.num_parameters()`` (one robot's env);
+    ``overrides``: the command line ``cfg`` was composed with (its ``algo.`` fields win over an algo preset)."""
+    cfg = validate_run(cfg, overrides or [])
     env = make_env_stack(cfg.env, seed=cfg.seed, num_robots=1)
     try:
         algo = build_algorithm(cfg.algo, env, torch.device("cpu"))
@@ -42,8 +43,9 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point (``tb3nav-params``): Hydra overrides as arguments."""
     register_configs()
     with initialize_config_module(config_module="tb3nav.conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=list(sys.argv[1:] if argv is None else argv))
-    print(json.dumps(count_parameters(cfg)))
+        overrides = list(sys.argv[1:] if argv is None else argv)
+        cfg = compose(config_name="config", overrides=overrides)
+    print(json.dumps(count_parameters(cfg, overrides)))
 
 
 if __name__ == "__main__":

@@ -479,15 +479,6 @@ def test_fused_adam_updates_equal_the_plain_adam_loop(name):
     assert_same_updates(fast, plain, updates=6)
 
 
-@pytest.mark.slow  # a cold torch.compile of the loss takes minutes on 2 loaded cores; compile_loss is opt-in
-@pytest.mark.parametrize("name", ALGOS)
-def test_compiled_loss_updates_equal_the_eager_ones(name):
-    """Same math: with ``compile_loss`` the updates give the eager path's losses, gradients and weights on the same
-    batches and seed, within 1e-5 relative (three updates: TD3's actor moves on the first and third)."""
-    fast, eager = build(name, seed=0, compile_loss=True), build(name, seed=0)
-    assert_same_updates(fast, eager, updates=3)
-
-
 def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
     from tb3nav.modules.compiled import compiled_or_eager
 

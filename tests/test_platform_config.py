@@ -15,6 +15,7 @@ from tb3nav.platform.config import (
     LoggerConfig,
     TrainConfig,
     apply_algo_preset,
+    command_line_keys,
     as_schema,
     config_hash,
     resolve_callable,
@@ -91,6 +92,14 @@ def test_algo_preset_merges_and_unknown_preset_lists_choices():
     cfg = compose_config(["train.algo_preset=huge"], algo=LINEAR_STEERING_CFG)
     with pytest.raises(ConfigError, match=r"train.algo_preset: 'huge' is not allowed; .* are debug"):
         apply_algo_preset(cfg)
+
+
+def test_the_command_line_wins_over_the_algo_preset():
+    overrides = ["algo=sac", "experiment=debug", "algo.batch_size=7"]
+    assert apply_algo_preset(compose_config(overrides), overrides).algo.batch_size == 7
+    preset = apply_algo_preset(compose_config(overrides), []).algo.batch_size  # without the command line
+    assert preset == compose_config(["algo=sac"]).algo.presets.debug.batch_size != 7
+    assert command_line_keys(["algo=sac", "+algo.x=1", "~algo.y", "seed=0,1"]) == ["algo", "algo.x", "seed"]
 
 
 def test_builder_path_errors_name_the_field():

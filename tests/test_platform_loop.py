@@ -100,6 +100,9 @@ def test_run_dir_holds_config_metrics_checkpoints_and_eval(tmp_path, linear_cfg,
     assert summary["episodes"] == 4 and summary["env_steps"] == state["env_steps"] == 512
     assert abs(summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"] - 1) < 1e-9
     assert "command" in summary and summary["wall_clock_s"] > 0
+    machine = summary["machine"]  # what ran it besides the code
+    assert machine["torch"] == torch.__version__.split("+")[0] and machine["threads"] == torch.get_num_threads() >= 1
+    assert machine["torchrl"] and machine["cpu"] and machine["cpu_count"] >= 1
     csv_header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
     assert set(csv_header) == keys
     # periodic evaluations at 256 and 512; best.pt is the first best of them

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from omegaconf import OmegaConf
 
 from conftest import LINEAR_STEERING_CFG, ROOT, subprocess_env
 from tb3nav.platform.checkpoint import load_checkpoint
@@ -37,13 +38,17 @@ def _run(cmd: list[str], timeout: float = 90, **env: str) -> subprocess.Complete
 
 
 _debug_runs: dict[str, Path] = {}
+#: the debug runs' ``algo.prefill_steps``, which every debug preset sets to another value: the command line wins
+PREFILL = 96
 
 
 def _debug_run(algo: str, tmp_path_factory) -> Path:
-    """Train ``algo`` through the CLI with ``experiment=debug`` once per session; its run dir."""
+    """Train ``algo`` through the CLI with ``experiment=debug`` once per session, with a command-line ``algo.``
+    field that the debug preset also sets (:data:`PREFILL`); its run dir."""
     if algo not in _debug_runs:
         run_dir = tmp_path_factory.mktemp("runs") / algo
-        _run(_train_cmd(f"algo={algo}", "experiment=debug", f"run_dir={run_dir}"), timeout=300)
+        _run(_train_cmd(f"algo={algo}", "experiment=debug", f"algo.prefill_steps={PREFILL}", f"run_dir={run_dir}"),
+             timeout=300)
         _debug_runs[algo] = run_dir
     return _debug_runs[algo]
 
@@ -56,6 +61,7 @@ def test_every_algo_recipe_trains_end_to_end_with_debug(tmp_path_factory, tmp_pa
     assert last["loop"]["env_steps"] == rows[-1]["train/env_steps"] >= 512
     assert last["loop"]["updates"] > 0 and any(k.startswith("train/loss") for k in set().union(*rows))
     assert (run_dir / "best.pt").is_file() and json.loads((run_dir / "eval.json").read_text())["episodes"] == 4
+    assert OmegaConf.load(run_dir / "config.yaml").algo.prefill_steps == PREFILL
     # the checkpoint evaluates (in-process here; the CLI is tested once below)
     summary = evaluate_checkpoint(run_dir / "best.pt", episodes=3, out=tmp_path / "eval_again")
     assert summary["episodes"] == 3

@@ -3,6 +3,7 @@ into a results tree, then the report (both tables, the curves, the pages).
 
     python -m tb3nav.recipes.study                     # make study: conf/study_grid/full.yaml, into results/
     python -m tb3nav.recipes.study study_grid=quick    # make study-quick: a debug grid in minutes, under runs/
+    python -m tb3nav.recipes.study train=false         # export, publish and report the runs finished so far
 
 A grid (``grids.<name>``) is the sweep of one multirun, ``tb3nav-train -m <jobs> <grid> runs_root=<runs_root>``;
 the grids run one after another, each with its launcher's parallelism (``hydra/launcher=local``: joblib, 2 jobs).
@@ -62,6 +63,8 @@ class StudyRunConfig:
         jobs: overrides of every job of every grid (launcher, threads, budget, ...).
         grids: name -> the sweep's overrides (what follows ``tb3nav-train -m``), one multirun each, in order.
         report: overrides of the report recipe (``docs_dir=null``, ...).
+        train: ``false`` runs no grid: only the give-back, the export with the chain links' checkpoints and the
+            report of the runs finished so far (to land them while others are still training).
     """
 
     runs_root: str = "runs/study"
@@ -69,6 +72,7 @@ class StudyRunConfig:
     jobs: list[str] = field(default_factory=list)
     grids: dict[str, list[str]] = field(default_factory=dict)
     report: list[str] = field(default_factory=list)
+    train: bool = True
 
 
 ConfigStore.instance().store(name="study_run_schema", node=StudyRunConfig)
@@ -168,7 +172,7 @@ def run_study(options: StudyRunConfig) -> int:
     """Every grid, then the export and the report (see the module docstring); returns the exit status."""
     for run_dir in restore_links(options):
         print(f"{run_dir}: given back from {_results_folder(options, run_dir)} (a finished chain link)", flush=True)
-    failed = [grid for grid in options.grids if _run(sweep_command(options, grid)) != 0]
+    failed = [grid for grid in options.grids if options.train and _run(sweep_command(options, grid)) != 0]
     runs = finished_runs(options.runs_root)
     print(f"{len(runs)} finished runs under {options.runs_root}", flush=True)
     if runs and _run(report_command(options, runs)) != 0:

@@ -155,6 +155,12 @@ def test_the_study_path_trains_a_chain_through_joblib_then_exports_and_reports(t
     cells = json.loads((tmp_path / "results" / "study" / "table.json").read_text())
     filled = {(c["algo"], c["stage"]) for c in cells if c["seeds"]}
     assert filled == {("TD3", 4), ("TD3", 5)}
+    # train=false lands what is finished (export, the link's checkpoint, report) and trains nothing
+    (results / "stage4-beams10-seed0" / "last.pt").unlink()
+    options.train, options.jobs = False, [item.replace("=64", "=128") for item in jobs]
+    assert run_study(options) == 0
+    assert (results / "stage4-beams10-seed0" / "last.pt").is_file(), "link 1 published again"
+    assert json.loads((results / "stage5-beams10-seed0" / "eval.json").read_text())["env_steps"] == link["env_steps"]
 
 
 def test_the_readme_states_the_full_grids_budgets():

@@ -60,6 +60,7 @@ algo:
       replay_capacity: 4096
       prefill_steps: 16
       lr_warmup_steps: 0
+      compile_losses: false
   observation_key: observation
   actor_layers: 2
   actor_units: 128
@@ -100,6 +101,7 @@ algo:
   replay_capacity: 200000
   prefill_steps: 500
   reward_replay_fraction: 0.25
+  compile_losses: true
   compile_train_step: false
   cudagraph: false
   rssm_scan_unroll: 8

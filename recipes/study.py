@@ -172,7 +172,7 @@ def run_study(options: StudyRunConfig) -> int:
     """Every grid, then the export and the report (see the module docstring); returns the exit status."""
     for run_dir in restore_links(options):
         print(f"{run_dir}: given back from {_results_folder(options, run_dir)} (a finished chain link)", flush=True)
-    failed = [grid for grid in options.grids if options.train and _run(sweep_command(options, grid)) != 0]
+    failed = [grid for grid in options.grids if _run(sweep_command(options, grid)) != 0] if options.train else []
     runs = finished_runs(options.runs_root)
     print(f"{len(runs)} finished runs under {options.runs_root}", flush=True)
     if runs and _run(report_command(options, runs)) != 0:

@@ -5,6 +5,7 @@ dicts, configs."""
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import pytest
@@ -599,3 +600,18 @@ def test_compiled_losses_update_as_the_eager_ones(fixed_batch):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
             if b.grad is not None:
                 assert (a.grad - b.grad).norm() <= 1e-5 * b.grad.norm() + 1e-7
+
+
+def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
+    from tb3nav.modules.compiled import compiled_or_eager
+
+    def broken_backend(graph, example_inputs):
+        raise RuntimeError("no C++ compiler")
+
+    fn = compiled_or_eager(lambda x: x * 2, "the test function", backend=broken_backend)
+    with pytest.warns(RuntimeWarning, match="torch.compile of the test function failed") as record:
+        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))
+    assert len(record) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))

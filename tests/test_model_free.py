@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import copy
 import io
-import warnings
 from pathlib import Path
 
 import pytest
@@ -477,18 +476,3 @@ def test_fused_adam_updates_equal_the_plain_adam_loop(name):
         plain.optimizers[key] = torch.optim.Adam(group["params"], lr=group["lr"], foreach=False, fused=False)
     assert all(opt.defaults["fused"] for opt in fast.optimizers.values())
     assert_same_updates(fast, plain, updates=6)
-
-
-def test_a_failing_compiler_falls_back_to_eager_with_one_warning():
-    from tb3nav.modules.compiled import compiled_or_eager
-
-    def broken_backend(graph, example_inputs):
-        raise RuntimeError("no C++ compiler")
-
-    fn = compiled_or_eager(lambda x: x * 2, "the test function", backend=broken_backend)
-    with pytest.warns(RuntimeWarning, match="torch.compile of the test function failed") as record:
-        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))
-    assert len(record) == 1
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert torch.equal(fn(torch.ones(3)), torch.full((3,), 2.0))
